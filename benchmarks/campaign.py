@@ -29,10 +29,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from sitl_harness import batch
-from sitl_harness.campaign import run_campaign
-from sitl_harness.campaign_file import load_campaign
-from sitl_harness.campaign_store import ResultStore
+from sitl_harness.batch import simulator as batch
+from sitl_harness.batch.campaign import run_campaign
+from sitl_harness.batch.campaign_file import load_campaign
+from sitl_harness.batch.store import ResultStore
 
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "campaigns" / "paper.toml"
 

@@ -359,7 +359,7 @@ def config_from_args(args: argparse.Namespace) -> AirConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Run an air node until interrupted (Ctrl-C / SIGTERM), printing a stats line now and then."""
-    from sitl_harness.processes import sigterm_as_interrupt
+    from sitl_harness.fullstack.processes import sigterm_as_interrupt
 
     try:
         config = config_from_args(args)

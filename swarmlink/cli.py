@@ -18,11 +18,17 @@ from collections.abc import Sequence
 
 #: name -> (module, one-line help). Add a line here when a package grows a command.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "experiment": ("sitl_harness.experiment", "run a named localization experiment (circle)"),
+    "experiment": ("sitl_harness.batch.experiment", "run a named localization experiment (circle)"),
     "vehicle": ("sitl_harness.vehicle", "run one simulated MAVLink multicopter (ArduPilot/PX4)"),
     "air": ("sitl_harness.air", "run the air node: the emulated radio channel (zenoh)"),
-    "campaign": ("sitl_harness.campaign", "Monte-Carlo campaigns of the batch simulator; report"),
-    "sim": ("sitl_harness.sim_cli", "full-stack SITL swarm: autopilots, daemons, radio; a report"),
+    "campaign": (
+        "sitl_harness.batch.campaign",
+        "Monte-Carlo campaigns of the batch simulator; report",
+    ),
+    "sim": (
+        "sitl_harness.fullstack.cli",
+        "full-stack SITL swarm: autopilots, daemons, radio; a report",
+    ),
     "radio": ("radio_drivers.cli", "radio tools: listen to any radio (spec string)"),
     "check-config": ("companion.cli", "validate a companion daemon configuration (TOML)"),
     "fly": ("companion.cli", "run the companion daemon on a drone (--config FILE)"),

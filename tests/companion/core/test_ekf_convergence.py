@@ -1,6 +1,6 @@
 """The filter converges where the paper says it does (sec. 3.3-3.5), and fails where it must.
 
-Scenario (sitl_harness.circle): a MAV circles a receiver at 2.5 +- 1.2 m (so 1.3-3.7 m away,
+Scenario (sitl_harness.batch.circle): a MAV circles a receiver at 2.5 +- 1.2 m (so 1.3-3.7 m away,
 starting ~2.6 m from the filter's x = y = 1 m guess), 60 s at 5 Hz, ground truth altered with
 sigma_v = 0.2, sigma_z = 0.2, sigma_psi = 0.2 and RSSI with 5 dB noise. Thresholds, and why:
 
@@ -22,7 +22,7 @@ import numpy as np
 from companion.core import ekf
 from companion.core.models import Linearisation, Models, OwnStateModel, SparseRow
 from companion.core.state import PSI_I, PSI_J
-from sitl_harness import circle
+from sitl_harness.batch import circle
 
 SEEDS = range(40)
 

@@ -13,7 +13,7 @@ from companion.core.models import RssiModel, UwbRangeModel
 from companion.core.state import N_STATE, X, Y
 from companion.core.task import Arena, TaskParams
 from companion.core.types import NeighbourMessage, OwnState, Reception
-from sitl_harness.batch import Cell, SimParams, simulate
+from sitl_harness.batch.simulator import Cell, SimParams, simulate
 from sitl_harness.channel import ChannelParams
 
 ARENA = Arena.square(4.0)

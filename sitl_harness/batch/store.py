@@ -1,5 +1,5 @@
 """The results of a campaign: `DIR/results.sqlite`, one row per finished run written as it
-finishes, so a killed campaign resumes with only its missing runs (and `sitl_harness.report`
+finishes, so a killed campaign resumes with only its missing runs (and `sitl_harness.batch.report`
 needs nothing else).
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl_harness.campaign_file import CellTask
+from sitl_harness.batch.campaign_file import CellTask
 from sitl_harness.errors import ResultsError
 
 RESULTS_FILE = "results.sqlite"

@@ -1,12 +1,12 @@
 """Full-stack swarm runs: the scenario, the processes it starts, and what it writes.
 
 One run (`run_sim`): a zenoh router in this process (which also records ground truth), the air
-node, one autopilot per drone (see `sitl_harness.launchers`) and one companion daemon per drone
-(`swarmlink fly` with a generated config), each in its own supervised process. Every drone takes
-off to `takeoff_height_m` in guided/offboard mode from a corner and flies the room task of the
-paper's sec. 5.1; ground truth is watched for collisions and arena exits. At the duration (or a
-collision with `stop_on_collision`, a child crash, or Ctrl-C/SIGTERM) everything is stopped in
-order (daemons, then autopilots, then the air node) and DIR receives:
+node, one autopilot per drone (see `sitl_harness.fullstack.launchers`) and one companion daemon
+per drone (`swarmlink fly` with a generated config), each in its own supervised process. Every
+drone takes off to `takeoff_height_m` in guided/offboard mode from a corner and flies the room
+task of the paper's sec. 5.1; ground truth is watched for collisions and arena exits. At the
+duration (or a collision with `stop_on_collision`, a child crash, or Ctrl-C/SIGTERM) everything
+is stopped in order (daemons, then autopilots, then the air node) and DIR receives:
 
     scenario.toml     the resolved scenario (every option; it reruns the same run)
     seeds.json        the seed of every random part, derived from the scenario's one seed
@@ -324,8 +324,8 @@ class SwarmRun:
     """One run: start in order, watch, stop in reverse order, write the outputs."""
 
     def __init__(self, scenario: Scenario, out_dir: Path, stream: TextIO):
-        from sitl_harness.launchers import DroneSlot, start_positions
-        from sitl_harness.live import LiveView
+        from sitl_harness.fullstack.launchers import DroneSlot, start_positions
+        from sitl_harness.fullstack.live import LiveView
 
         self.sc = scenario
         self.out_dir = out_dir
@@ -369,13 +369,13 @@ class SwarmRun:
         out.mkdir(parents=True, exist_ok=True)
 
     def run(self) -> SimResult:
-        from sitl_harness.processes import (
+        from sitl_harness.fullstack.processes import (
             ChildCrashed,
             ChildNotReady,
             Supervisor,
             sigterm_as_interrupt,
         )
-        from sitl_harness.truthlog import TruthRecorder
+        from sitl_harness.fullstack.truthlog import TruthRecorder
 
         self.prepare_out_dir()
         self._write_inputs()
@@ -472,7 +472,7 @@ class SwarmRun:
         raise SimError(f"cannot open the zenoh router on a loopback port: {last}")
 
     def _launcher(self, endpoint: str):
-        from sitl_harness import launchers
+        from sitl_harness.fullstack import launchers
 
         ctx = launchers.LaunchContext(self.sc.swarm, endpoint, self.out_dir)
         if self.sc.autopilot == "ardupilot":
@@ -497,7 +497,7 @@ class SwarmRun:
     def _start_air(self, sup: Any, endpoint: str) -> None:
         from sitl_harness.air import READY_LINE, AirConfig, air_argv
         from sitl_harness.channel import ChannelParams
-        from sitl_harness.processes import ChildSpec
+        from sitl_harness.fullstack.processes import ChildSpec
 
         c = self.sc.channel
         channel = ChannelParams(
@@ -523,7 +523,7 @@ class SwarmRun:
         self.live.message(
             f"started {self.sc.drones} {launcher.name} autopilot(s); waiting for their truth poses"
         )
-        from sitl_harness.processes import ChildNotReady
+        from sitl_harness.fullstack.processes import ChildNotReady
 
         try:
             sup.wait_until(
@@ -621,7 +621,7 @@ class SwarmRun:
 
     def _start_daemons(self, sup: Any, launcher: Any, endpoint: str) -> None:
         from companion.config import write_config
-        from sitl_harness.processes import ChildSpec
+        from sitl_harness.fullstack.processes import ChildSpec
 
         conf_dir = self.out_dir / "configs"
         conf_dir.mkdir(exist_ok=True)
@@ -640,7 +640,7 @@ class SwarmRun:
                     dump_stacks_on_hang=True,
                 )
             )
-        from sitl_harness.live import DaemonStatus
+        from sitl_harness.fullstack.live import DaemonStatus
 
         self.status = DaemonStatus(
             {s.name: self.out_dir / f"drone{s.node_id}.mcap" for s in self.slots}
@@ -657,7 +657,7 @@ class SwarmRun:
                 n in latest and latest[n].armed and latest[n].height_m >= height for n in self.nodes
             )
 
-        from sitl_harness.processes import ChildNotReady
+        from sitl_harness.fullstack.processes import ChildNotReady
 
         try:
             sup.wait_until(
@@ -725,7 +725,7 @@ class SwarmRun:
             time.sleep(0.1)
 
     def _show(self, latest: Mapping[str, Any], t_s: float, phase: str = "flying") -> None:
-        from sitl_harness.live import drone_views
+        from sitl_harness.fullstack.live import drone_views
 
         status = None
         if self.status is not None:
@@ -743,8 +743,8 @@ class SwarmRun:
         self, result: SimResult, t0: float | None, t_end: float, exits: list[Any]
     ) -> dict[str, Any]:
         t_out = time.monotonic()
+        from sitl_harness.fullstack.report import plot_report  # matplotlib only inside
         from sitl_harness.metrics import SquareArena, rule_counts, run_metrics
-        from sitl_harness.sim_report import plot_report  # matplotlib only inside
 
         facts: dict[str, Any] = {
             "ended_by": result.ended_by,
@@ -876,7 +876,7 @@ def load_run_arrays(
     The grid spans [t_start_s, t_end_s] (default: wherever every node has truth). Raises
     SimError when there is not enough truth to build it.
     """
-    from sitl_harness.truthlog import read_truth, resample
+    from sitl_harness.fullstack.truthlog import read_truth, resample
 
     truth_path = Path(out_dir) / "truth.mcap"
     tracks = read_truth(truth_path) if truth_path.exists() else {}
@@ -908,7 +908,7 @@ def daemon_arrays(
     """
     from companion.core.types import Rule
     from companion.flightlog import read_flightlog
-    from sitl_harness.sim_report import NO_COMMAND
+    from sitl_harness.fullstack.report import NO_COMMAND
 
     n, t = len(nodes), np.asarray(grid_t_s, dtype=float)
     est = np.zeros((t.size, n, n, 2))

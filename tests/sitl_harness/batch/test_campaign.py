@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from sitl_harness.campaign import Progress, run_campaign
-from sitl_harness.campaign_file import load_campaign, run_seed
+from sitl_harness.batch.campaign import Progress, run_campaign
+from sitl_harness.batch.campaign_file import load_campaign, run_seed
+from sitl_harness.batch.report import summarise, z_test
 from sitl_harness.errors import CampaignConfigError
-from sitl_harness.report import summarise, z_test
 from swarmlink.cli import main
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 TINY = ROOT / "configs" / "campaigns" / "tiny.toml"
 PAPER = ROOT / "configs" / "campaigns" / "paper.toml"
 

@@ -1,6 +1,6 @@
 """`swarmlink experiment circle`: the paper's preliminary localization test (sec. 3.5) as a command.
 
-Runs `sitl_harness.circle` over many seeds (one batch of filters), prints a short summary, and
+Runs `sitl_harness.batch.circle` over many seeds (one batch of filters), prints a short summary, and
 writes DIR/metrics.json, DIR/config.json (the resolved scenario and seeds) and DIR/circle.png
 (the panels of the paper's fig. circleflight_localization: x and y vs ground truth, range vs the
 inverted log-distance model, bearing error over time).
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl_harness import circle
+from sitl_harness.batch import circle
 from sitl_harness.errors import ParameterError
 
 

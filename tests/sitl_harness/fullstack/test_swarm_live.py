@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from sitl_harness.live import LiveView, drone_views, status_lines, true_relative
+from sitl_harness.fullstack.live import LiveView, drone_views, status_lines, true_relative
 from sitl_harness.truth import TruthPose
 
 
@@ -71,7 +71,7 @@ def test_tty_redraws_in_place_and_plain_is_rate_limited():
 
 def test_flight_log_tail_reads_a_growing_log_once(tmp_path):
     from companion.flightlog import FlightLog
-    from sitl_harness.live import DaemonStatus, FlightLogTail
+    from sitl_harness.fullstack.live import DaemonStatus, FlightLogTail
 
     path = tmp_path / "drone1.mcap"
     tail = FlightLogTail(path)

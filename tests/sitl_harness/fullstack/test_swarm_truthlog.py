@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import zenoh
 
+from sitl_harness.fullstack.truthlog import TruthRecorder, read_truth, resample
 from sitl_harness.truth import TruthPose, truth_key
-from sitl_harness.truthlog import TruthRecorder, read_truth, resample
 
 
 def _circle_pose(node: str, t: float) -> TruthPose:

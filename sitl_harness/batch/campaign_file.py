@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
 
-from sitl_harness.batch import Cell, SimParams, validate_brain_overrides
+from sitl_harness.batch.simulator import Cell, SimParams, validate_brain_overrides
 from sitl_harness.channel import ChannelParams
 from sitl_harness.errors import CampaignConfigError, ParameterError
 

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl_harness.campaign_store import ResultStore
+from sitl_harness.batch.store import ResultStore
 from sitl_harness.errors import ResultsError
 
 SUMMARY_FILE = "summary.json"
@@ -291,7 +291,7 @@ def _trajectories(
     variant with avoidance) with their trajectories, and plot them in the arena."""
     import matplotlib.pyplot as plt
 
-    from sitl_harness.batch import cell_from_resolved, simulate
+    from sitl_harness.batch.simulator import cell_from_resolved, simulate
 
     picks = []
     for team in _teams(summary)[:2]:

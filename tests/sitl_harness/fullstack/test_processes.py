@@ -12,7 +12,13 @@ import time
 
 import pytest
 
-from sitl_harness.processes import ChildCrashed, ChildNotReady, ChildSpec, Supervisor, pid_alive
+from sitl_harness.fullstack.processes import (
+    ChildCrashed,
+    ChildNotReady,
+    ChildSpec,
+    Supervisor,
+    pid_alive,
+)
 
 #: a child that announces itself, records the stop signal it gets in ORDER_FILE, then exits
 CHILD = textwrap.dedent(
@@ -38,7 +44,7 @@ PARENT = textwrap.dedent(
     """
     import json, sys, time
     from pathlib import Path
-    from sitl_harness.processes import ChildSpec, Supervisor, sigterm_as_interrupt
+    from sitl_harness.fullstack.processes import ChildSpec, Supervisor, sigterm_as_interrupt
     log_dir, order_file, child_code = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
     with sigterm_as_interrupt():
         try:

@@ -11,15 +11,15 @@ from pathlib import Path
 import pytest
 
 from sitl_harness.errors import ParameterError
-from sitl_harness.launchers import (
+from sitl_harness.fullstack.cli import configure, scenario_from_args
+from sitl_harness.fullstack.launchers import (
     BuiltinLauncher,
     DroneSlot,
     LaunchContext,
     ne_to_lat_lon,
     start_positions,
 )
-from sitl_harness.sim_cli import configure, scenario_from_args
-from sitl_harness.swarm import (
+from sitl_harness.fullstack.swarm import (
     Scenario,
     ScenarioError,
     SwarmRun,
@@ -29,7 +29,7 @@ from sitl_harness.swarm import (
     scenario_to_toml,
 )
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+SCENARIOS = Path(__file__).resolve().parents[3] / "configs" / "scenarios"
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -182,7 +182,7 @@ def test_out_dir_reuse(tmp_path):
 
 
 def test_cli_refuses_a_bad_scenario_before_starting(tmp_path, capsys):
-    from sitl_harness.sim_cli import EXIT_BAD_SCENARIO, run
+    from sitl_harness.fullstack.cli import EXIT_BAD_SCENARIO, run
 
     out = tmp_path / "never"
     args = _args("--drones", "30", "--arena", "2", "--out", str(out))

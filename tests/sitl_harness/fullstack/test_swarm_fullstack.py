@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 
 from companion.flightlog import read_flightlog
+from sitl_harness.fullstack.processes import pid_alive
+from sitl_harness.fullstack.swarm import Scenario, SwarmRun, load_run_arrays, load_scenario, run_sim
+from sitl_harness.fullstack.truthlog import read_truth
 from sitl_harness.metrics import estimate_errors
-from sitl_harness.processes import pid_alive
-from sitl_harness.swarm import Scenario, SwarmRun, load_run_arrays, load_scenario, run_sim
-from sitl_harness.truthlog import read_truth
 
 
 def _alive_with(text: str) -> list[int]:
@@ -144,7 +144,7 @@ def test_outputs_exist_and_parse(three_drones):
 def test_no_avoidance_collides_where_truth_says(tmp_path):
     out = tmp_path / "run"
     scenario = load_scenario(
-        Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "no_avoidance.toml",
+        Path(__file__).resolve().parents[3] / "configs" / "scenarios" / "no_avoidance.toml",
         {"duration_s": 20.0, "live": "plain", "seed": 5, "stop_on_collision": True},
     )
     stream = io.StringIO()

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from sitl_harness.batch import (
+from sitl_harness.batch.simulator import (
     Cell,
     SimParams,
     brain_params,

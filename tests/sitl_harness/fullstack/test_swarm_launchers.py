@@ -17,15 +17,15 @@ import pytest
 import zenoh
 
 from sitl_harness.errors import ParameterError
-from sitl_harness.launchers import (
+from sitl_harness.fullstack.launchers import (
     ArduPilotLauncher,
     DroneSlot,
     LaunchContext,
     Px4Launcher,
     ne_to_lat_lon,
 )
-from sitl_harness.processes import ChildSpec, Supervisor
-from sitl_harness.swarm import Scenario, free_ports, run_sim
+from sitl_harness.fullstack.processes import ChildSpec, Supervisor
+from sitl_harness.fullstack.swarm import Scenario, free_ports, run_sim
 from sitl_harness.truth import TruthPose, truth_key
 
 
@@ -91,7 +91,8 @@ def test_truth_bridge_publishes_a_vehicle_pose(tmp_path):
             )  # fmt: skip
             sup.wait_for_log(vehicle, "listening", 60)
             sup.start(
-                ChildSpec("bridge", [python, "-m", "sitl_harness.launchers", "truth-bridge",
+                ChildSpec("bridge", [python, "-m", "sitl_harness.fullstack.launchers",
+                                    "truth-bridge",
                           "--mavlink", f"tcp:127.0.0.1:{mav_port}", "--node", "7",
                           "--home", "10,20", "--swarm", "b", "--zenoh", endpoint])
             )  # fmt: skip

@@ -88,7 +88,7 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
 
 def scenario_from_args(args: argparse.Namespace) -> Any:
     """The resolved Scenario: defaults < scenario file < options < --set (ScenarioError)."""
-    from sitl_harness.swarm import ScenarioError, load_scenario, parse_scenario
+    from sitl_harness.fullstack.swarm import ScenarioError, load_scenario, parse_scenario
 
     overrides: dict[str, Any] = {}
     for option, key in _OPTION_KEYS.items():
@@ -105,7 +105,7 @@ def scenario_from_args(args: argparse.Namespace) -> Any:
         raise ScenarioError(str(exc)) from None
     if args.scenario is not None:
         return load_scenario(args.scenario, overrides)
-    from sitl_harness.swarm import merge_overrides
+    from sitl_harness.fullstack.swarm import merge_overrides
 
     return parse_scenario(merge_overrides({}, overrides), source="command line")
 
@@ -146,7 +146,7 @@ def summary_lines(result: Any) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """Resolve the scenario, run it, print where the outputs are; the last line is the report."""
     from sitl_harness.errors import HarnessError
-    from sitl_harness.swarm import ScenarioError, run_sim
+    from sitl_harness.fullstack.swarm import ScenarioError, run_sim
 
     try:
         scenario = scenario_from_args(args)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sitl_harness.errors import ParameterError
-from sitl_harness.processes import ChildSpec
+from sitl_harness.fullstack.processes import ChildSpec
 
 #: metres per degree of latitude (spherical earth, fine for a room-sized arena)
 M_PER_DEG_LAT = 111_320.0
@@ -254,7 +254,7 @@ class ArduPilotLauncher(Launcher):
         bridge = ChildSpec(
             f"truthbridge{slot.node_id}",
             [
-                self.ctx.python, "-m", "sitl_harness.launchers", "truth-bridge",
+                self.ctx.python, "-m", "sitl_harness.fullstack.launchers", "truth-bridge",
                 "--mavlink", f"tcp:127.0.0.1:{self.mavlink_port(slot) + 2}",
                 "--node", slot.name,
                 "--home", f"{slot.home_ne_m[0]},{slot.home_ne_m[1]}",
@@ -312,7 +312,7 @@ class Px4Launcher(Launcher):
         bridge = ChildSpec(
             f"truthbridge{slot.node_id}",
             [
-                self.ctx.python, "-m", "sitl_harness.launchers", "truth-bridge",
+                self.ctx.python, "-m", "sitl_harness.fullstack.launchers", "truth-bridge",
                 "--mavlink", f"udpout:127.0.0.1:{18570 + slot.index}",
                 "--sysid", str(slot.index + 1),
                 "--node", slot.name,
@@ -405,7 +405,7 @@ def truth_bridge(
 def _main(argv: Sequence[str] | None = None) -> int:
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m sitl_harness.launchers")
+    parser = argparse.ArgumentParser(prog="python -m sitl_harness.fullstack.launchers")
     sub = parser.add_subparsers(dest="command", required=True)
     tb = sub.add_parser("truth-bridge", help="publish a real SITL's pose as truth on zenoh")
     tb.add_argument("--mavlink", required=True)

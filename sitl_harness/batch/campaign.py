@@ -1,14 +1,15 @@
 """Monte-Carlo campaigns: run a campaign file's cells across worker processes, resumably.
 
 `swarmlink campaign FILE --out DIR [--jobs J] [--variants a,b]` expands the file into cells
-(variant, configuration, team size), runs each cell's runs as one batch (`sitl_harness.batch`)
-across J processes, and stores one row per run in `DIR/results.sqlite` the moment it finishes.
+(variant, configuration, team size), runs each cell's runs as one batch
+(`sitl_harness.batch.simulator`) across J processes, and stores one row per run in
+`DIR/results.sqlite` the moment it finishes.
 Run it again after a kill and only the missing runs are simulated. `swarmlink campaign report DIR`
-writes the summary, tables and figures (`sitl_harness.report`).
+writes the summary, tables and figures (`sitl_harness.batch.report`).
 
 This module holds the execution, the progress line and the CLI. What a campaign file means
-(schema, loading, seeds) is in `sitl_harness.campaign_file`; the results database (one row per
-run, resume) in `sitl_harness.campaign_store`.
+(schema, loading, seeds) is in `sitl_harness.batch.campaign_file`; the results database (one row per
+run, resume) in `sitl_harness.batch.store`.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from sitl_harness.batch import resolved
-from sitl_harness.campaign_file import Campaign, CellTask, load_campaign
-from sitl_harness.campaign_store import RESULTS_FILE, ResultStore
+from sitl_harness.batch.campaign_file import Campaign, CellTask, load_campaign
+from sitl_harness.batch.simulator import resolved
+from sitl_harness.batch.store import RESULTS_FILE, ResultStore
 from sitl_harness.errors import CampaignConfigError, ResultsError
 
 log = logging.getLogger(__name__)
@@ -125,7 +126,7 @@ def _init_worker(q: Any) -> None:
 
 def _run_task(task: CellTask) -> None:
     """Worker: simulate one cell, reporting every run through the queue as it finishes."""
-    from sitl_harness.batch import simulate
+    from sitl_harness.batch.simulator import simulate
 
     try:
         simulate(
@@ -285,7 +286,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `swarmlink campaign`; exit code 2 for a bad file or directory."""
-    from sitl_harness import report
+    from sitl_harness.batch import report
 
     try:
         if args.action == "report":
