@@ -7,7 +7,8 @@ async with open_autopilot("udpout:127.0.0.1:14550") as ap:
 MAVLink 2 signing: `open_autopilot(spec, signing=MavlinkSigning.from_file("mavlink.key"))`.
 """
 
-from companion.autopilot.base import Autopilot, AutopilotState, open_autopilot
+from companion.autopilot.base import Autopilot, AutopilotState
+from companion.autopilot.registry import open_autopilot
 from companion.autopilot.signing import MavlinkSigning
 
 __all__ = ["Autopilot", "AutopilotState", "MavlinkSigning", "open_autopilot"]

@@ -1,4 +1,4 @@
-"""The autopilot interface the daemon uses, whatever speaks MAVLink underneath (pymavlink, MAVSDK).
+"""The autopilot interface the daemon uses, and the link state every backend shares.
 
     async with open_autopilot("udpout:127.0.0.1:14550") as ap:   # opens the link, never blocks
         await ap.wait_ready(10.0)            # a vehicle is there and reports its state
@@ -9,23 +9,41 @@
 
 Samples are timestamped with the receiver's monotonic clock (`t_s`). The link is healthy while
 the vehicle has been heard within `link_timeout_s` (0.5 s by default).
+
+`Autopilot` is a concrete base in the way `radio_drivers.base.RadioDriver` is: it owns the link
+state (`link_ok`, `latest`, `states`, `wait_link`, `wait_ready`, the silence watchdog, the
+link-down sample), checks setpoints and take-off heights, and leaves to a backend only how it
+talks to the vehicle: `open`/`close`, `_send_velocity`, `_start_takeoff`, the mode commands and
+the `armed`/`mode` it last heard. A backend calls `_heard()` whenever the vehicle spoke,
+`_publish_state(...)` with each new position sample and `_refresh_status()` when the armed state
+or mode changed; `_on_link_up`/`_on_link_down` say what else happens on link changes.
+So link-loss behaviour is written once and cannot drift between backends.
 """
 
 from __future__ import annotations
 
 import abc
 import asyncio
+import logging
+import math
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import TracebackType
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
 from companion.autopilot.connection import parse_endpoint
-from companion.autopilot.errors import AutopilotError, AutopilotTimeout
+from companion.autopilot.errors import (
+    AutopilotError,
+    AutopilotTimeout,
+    LinkLostError,
+    SetpointError,
+)
 from companion.core.frames import ne_to_body
 from companion.core.types import OwnState
+
+log = logging.getLogger(__name__)
 
 Backend = Literal["pymavlink", "mavsdk"]
 
@@ -51,116 +69,6 @@ class AutopilotState:
     link_ok: bool
     flavour: str = ""
     height_source: str = "local"  #: "rangefinder" (fresh DISTANCE_SENSOR) or "local" (-z)
-
-
-class Autopilot(abc.ABC):
-    """An autopilot link: an async context manager with a state stream and a few commands."""
-
-    link_timeout_s: float
-
-    def _init_link_options(
-        self,
-        spec: str,
-        *,
-        link_timeout_s: float,
-        state_rate_hz: float,
-        setpoint_rate_hz: float,
-        setpoint_hold_s: float,
-        max_speed_mps: float,
-        origin_ne_m: tuple[float, float],
-        clock: Callable[[], float],
-    ) -> None:
-        """Check and keep the options every backend takes (one place for both constructors)."""
-        if not (link_timeout_s > 0 and state_rate_hz > 0 and setpoint_rate_hz > 2.0):
-            raise AutopilotError(
-                "link_timeout_s and state_rate_hz must be positive, setpoint_rate_hz above 2 Hz "
-                "(PX4 leaves OFFBOARD below that)"
-            )
-        self.endpoint = parse_endpoint(spec)
-        self.link_timeout_s = link_timeout_s
-        self.state_rate_hz = state_rate_hz
-        self.setpoint_rate_hz = setpoint_rate_hz
-        self.setpoint_hold_s = setpoint_hold_s
-        self.max_speed_mps = max_speed_mps
-        self.origin_ne_m = (float(origin_ne_m[0]), float(origin_ne_m[1]))
-        self._clock = clock
-
-    async def __aenter__(self) -> Autopilot:
-        await self.open()
-        return self
-
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        await self.close()
-
-    @abc.abstractmethod
-    async def open(self) -> None:
-        """Open the link (bind/connect) and start the background tasks; does not wait."""
-
-    @abc.abstractmethod
-    async def close(self) -> None:
-        """Stop streaming setpoints, close the link; idempotent."""
-
-    @property
-    @abc.abstractmethod
-    def link_ok(self) -> bool:
-        """True while the vehicle has been heard within `link_timeout_s`."""
-
-    @property
-    @abc.abstractmethod
-    def latest(self) -> AutopilotState | None:
-        """The newest state sample, or None before the first one."""
-
-    @abc.abstractmethod
-    async def wait_link(self, ok: bool = True, timeout_s: float | None = None) -> None:
-        """Wait until the link is up (ok=True) or down (ok=False); AutopilotTimeout on timeout."""
-
-    @abc.abstractmethod
-    async def wait_ready(self, timeout_s: float = 10.0) -> AutopilotState:
-        """Wait for a vehicle and its first complete state; AutopilotTimeout names the endpoint."""
-
-    @abc.abstractmethod
-    def states(self) -> AsyncIterator[AutopilotState]:
-        """Every new own-state sample, plus one (link_ok=False) the moment the link goes down.
-
-        After a loss, the first fresh state sample says link_ok=True again (never an old one).
-        """
-
-    @abc.abstractmethod
-    async def send_velocity_ne(self, vn_mps: float, ve_mps: float, yaw_rad: float) -> None:
-        """Command a horizontal velocity in the local NED frame with the heading held at yaw_rad.
-
-        Raises LinkLostError while the link is down (nothing is sent then).
-        """
-
-    @abc.abstractmethod
-    async def set_guided(self) -> None:
-        """Switch to the mode that follows setpoints (ArduPilot GUIDED, PX4 OFFBOARD)."""
-
-    @abc.abstractmethod
-    async def arm(self) -> None:
-        """Arm the motors and wait until the vehicle reports itself armed."""
-
-    @abc.abstractmethod
-    async def disarm(self, force: bool = False) -> None:
-        """Disarm the motors (force: even in the air)."""
-
-    @abc.abstractmethod
-    async def takeoff(self, height_m: float, timeout_s: float = 30.0) -> None:
-        """Climb to `height_m` above ground and hover there, ending in the guided mode."""
-
-    @abc.abstractmethod
-    async def land(self) -> None:
-        """Stop commanding and land where the vehicle is."""
-
-    @abc.abstractmethod
-    async def hold(self) -> None:
-        """Hand the vehicle back: stop commanding, switch to its position hold (ArduPilot
-        LOITER, PX4 Hold) and wait until it reports that mode; CommandRejected if it refuses."""
 
 
 #: a downward rangefinder's height is used while its last reading is this fresh
@@ -247,20 +155,308 @@ class StateFanout:
             self._queues.discard(q)
 
 
-def open_autopilot(spec: str, backend: Backend = "pymavlink", **options: Any) -> Autopilot:
-    """An unopened Autopilot for a connection string; use it with `async with`.
+class Autopilot(abc.ABC):
+    """An autopilot link: an async context manager with a state stream and a few commands.
 
-    backend "pymavlink" speaks to ArduPilot and PX4; "mavsdk" (PX4, needs the `px4` extra) uses
-    MAVSDK 4. `options` go to the backend's constructor (link_timeout_s, state_rate_hz, ...).
+    The base owns the link state; see the module docstring for what a backend implements.
     """
-    if backend == "pymavlink":
-        from companion.autopilot.mavlink import MavlinkAutopilot
 
-        return MavlinkAutopilot(spec, **options)
-    if backend == "mavsdk":
-        from companion.autopilot.mavsdk_backend import MavsdkAutopilot
+    def __init__(
+        self,
+        spec: str,
+        *,
+        link_timeout_s: float,
+        state_rate_hz: float,
+        setpoint_rate_hz: float,
+        setpoint_hold_s: float,
+        max_speed_mps: float,
+        origin_ne_m: tuple[float, float],
+        clock: Callable[[], float],
+    ) -> None:
+        """Check and keep the options every backend takes (one place for all constructors)."""
+        if not (link_timeout_s > 0 and state_rate_hz > 0 and setpoint_rate_hz > 2.0):
+            raise AutopilotError(
+                "link_timeout_s and state_rate_hz must be positive, setpoint_rate_hz above 2 Hz "
+                "(PX4 leaves OFFBOARD below that)"
+            )
+        self.endpoint = parse_endpoint(spec)
+        self.link_timeout_s = link_timeout_s
+        self.state_rate_hz = state_rate_hz
+        self.setpoint_rate_hz = setpoint_rate_hz
+        self.setpoint_hold_s = setpoint_hold_s
+        self.max_speed_mps = max_speed_mps
+        self.origin_ne_m = (float(origin_ne_m[0]), float(origin_ne_m[1]))
+        self._clock = clock
+        self._link_ok = False
+        self._up = asyncio.Event()
+        self._down = asyncio.Event()
+        self._down.set()
+        self._last_heard = -math.inf
+        self._fanout = StateFanout()
+        self._latest: AutopilotState | None = None
+        self.links_lost = 0
 
-        return MavsdkAutopilot(spec, **options)
-    from companion.autopilot.errors import EndpointError
+    # -- what a backend implements --------------------------------------------------------------
 
-    raise EndpointError(f"unknown autopilot backend {backend!r}: use 'pymavlink' or 'mavsdk'")
+    @abc.abstractmethod
+    async def open(self) -> None:
+        """Open the link (bind/connect) and start the background tasks; does not wait."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Stop streaming setpoints, close the link; idempotent."""
+
+    @property
+    @abc.abstractmethod
+    def armed(self) -> bool:
+        """The armed state the vehicle last reported."""
+
+    @property
+    @abc.abstractmethod
+    def mode(self) -> str:
+        """The flight mode the vehicle last reported (e.g. GUIDED, OFFBOARD, AUTO.LOITER)."""
+
+    @abc.abstractmethod
+    async def _send_velocity(self, vn_mps: float, ve_mps: float, yaw_rad: float) -> None:
+        """Send one checked setpoint (finite, within max speed, link up) and keep streaming it."""
+
+    @abc.abstractmethod
+    async def _start_takeoff(self, height_m: float) -> None:
+        """Ask the vehicle to climb to `height_m` (checked positive); do not wait for it."""
+
+    async def _after_takeoff(self) -> None:
+        """What ends a take-off once the height is reached (default: switch to guided)."""
+        await self.set_guided()
+
+    @abc.abstractmethod
+    async def set_guided(self) -> None:
+        """Switch to the mode that follows setpoints (ArduPilot GUIDED, PX4 OFFBOARD)."""
+
+    @abc.abstractmethod
+    async def arm(self) -> None:
+        """Arm the motors and wait until the vehicle reports itself armed."""
+
+    @abc.abstractmethod
+    async def disarm(self, force: bool = False) -> None:
+        """Disarm the motors (force: even in the air)."""
+
+    @abc.abstractmethod
+    async def land(self) -> None:
+        """Stop commanding and land where the vehicle is."""
+
+    @abc.abstractmethod
+    async def hold(self) -> None:
+        """Hand the vehicle back: stop commanding, switch to its position hold (ArduPilot
+        LOITER, PX4 Hold) and wait until it reports that mode; CommandRejected if it refuses."""
+
+    @abc.abstractmethod
+    def _on_link_up(self) -> None:
+        """The vehicle is heard again (e.g. ask for its streams)."""
+
+    @abc.abstractmethod
+    def _on_link_down(self) -> None:
+        """The link went down: forget partial state a new vehicle must report afresh."""
+
+    @property
+    def link_name(self) -> str:
+        """The endpoint as this backend spells it in messages."""
+        return str(self.endpoint)
+
+    def _no_vehicle_hint(self) -> str:
+        """Why no heartbeat may have come (the end of wait_ready's timeout message)."""
+        if self.endpoint.listens:
+            return "is the vehicle sending to this port?"
+        return "is the vehicle running and listening there?"
+
+    # -- the interface (shared) -----------------------------------------------------------------
+
+    async def __aenter__(self) -> Autopilot:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    @property
+    def link_ok(self) -> bool:
+        """True while the vehicle has been heard within `link_timeout_s`."""
+        return self._link_ok
+
+    @property
+    def latest(self) -> AutopilotState | None:
+        """The newest state sample, or None before the first one."""
+        return self._latest
+
+    async def wait_link(self, ok: bool = True, timeout_s: float | None = None) -> None:
+        """Wait until the link is up (ok=True) or down (ok=False); AutopilotTimeout on timeout."""
+        event = self._up if ok else self._down
+        try:
+            await asyncio.wait_for(event.wait(), timeout_s)
+        except TimeoutError:
+            what = "come up" if ok else "go down"
+            raise AutopilotTimeout(
+                f"autopilot link {self.link_name} did not {what} in {timeout_s:g} s"
+            ) from None
+
+    async def wait_ready(
+        self, timeout_s: float = 10.0, state_timeout_s: float | None = None
+    ) -> AutopilotState:
+        """Wait for a vehicle (its heartbeat within `timeout_s`), then for its first complete
+        state (within `state_timeout_s` more; default: what is left of `timeout_s`).
+
+        AutopilotTimeout names the endpoint and which of the two never came.
+        """
+        t0_s = self._clock()
+        try:
+            await self.wait_link(True, timeout_s)
+        except AutopilotTimeout:
+            raise AutopilotTimeout(
+                f"no autopilot heartbeat on {self.link_name} within {timeout_s:g} s: "
+                f"{self._no_vehicle_hint()}"
+            ) from None
+        if state_timeout_s is None:
+            state_timeout_s = max(0.0, t0_s + timeout_s - self._clock())
+        deadline = self._clock() + state_timeout_s
+        while self._latest is None or not self._latest.link_ok:
+            if self._clock() > deadline:
+                raise AutopilotTimeout(
+                    f"autopilot on {self.link_name} answers (heartbeats) but reported no "
+                    f"position (ATTITUDE and LOCAL_POSITION_NED) within {state_timeout_s:g} s: "
+                    "no position estimate yet? (a cold ArduPilot needs about 40 s)"
+                )
+            await asyncio.sleep(0.02)
+        return self._latest
+
+    def states(self) -> AsyncIterator[AutopilotState]:
+        """Every new own-state sample, plus one (link_ok=False) the moment the link goes down.
+
+        After a loss, the first fresh state sample says link_ok=True again (never an old one).
+        """
+        return self._fanout.stream()
+
+    async def send_velocity_ne(self, vn_mps: float, ve_mps: float, yaw_rad: float) -> None:
+        """Command a horizontal velocity in the local NED frame with the heading held at yaw_rad.
+
+        SetpointError for a non-finite or too fast setpoint; LinkLostError while the link is
+        down (nothing is sent then).
+        """
+        if not all(math.isfinite(v) for v in (vn_mps, ve_mps, yaw_rad)):
+            raise SetpointError(f"non-finite setpoint vn={vn_mps} ve={ve_mps} yaw={yaw_rad}")
+        speed = math.hypot(vn_mps, ve_mps)
+        if speed > self.max_speed_mps:
+            raise SetpointError(
+                f"setpoint speed {speed:.2f} m/s is above max_speed_mps={self.max_speed_mps:g}"
+            )
+        if not self._link_ok:
+            raise LinkLostError(f"autopilot link {self.link_name} is down: setpoint not sent")
+        await self._send_velocity(float(vn_mps), float(ve_mps), float(yaw_rad))
+
+    async def takeoff(self, height_m: float, timeout_s: float = 30.0) -> None:
+        """Climb to `height_m` above ground and hover there, ending in the guided mode."""
+        if not (math.isfinite(height_m) and height_m > 0):
+            raise SetpointError(f"take-off height must be positive, got {height_m}")
+        self._need_link()
+        await self._start_takeoff(float(height_m))
+        await self._wait_for(
+            lambda: self._latest is not None and self._latest.own.height_m >= 0.95 * height_m,
+            timeout_s,
+            f"the vehicle to climb to {height_m:g} m",
+        )
+        await self._after_takeoff()
+
+    # -- for backends ---------------------------------------------------------------------------
+
+    def _need_link(self) -> None:
+        """LinkLostError unless the link is up."""
+        if not self._link_ok:
+            raise LinkLostError(f"autopilot link {self.link_name} is down")
+
+    async def _wait_for(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
+        await poll_until(condition, timeout_s, what, self._clock)
+
+    def _is_guided(self, mode: str) -> bool:
+        """True for the mode that follows setpoints (backends know their flavour)."""
+        return mode in ("GUIDED", "OFFBOARD")
+
+    def _heard(self) -> None:
+        """The vehicle spoke: note when, and bring the link up if it was down."""
+        self._last_heard = self._clock()
+        if not self._link_ok:
+            self._set_link(True)
+
+    def _set_link(self, ok: bool) -> None:
+        """Bring the link up or down: events, counters, log, hooks, the link-down sample."""
+        self._link_ok = ok
+        if ok:
+            self._down.clear()
+            self._up.set()
+            log.info("autopilot link %s up", self.link_name)
+            self._on_link_up()
+            return
+        self.links_lost += 1
+        self._up.clear()
+        self._down.set()
+        self._on_link_down()
+        log.warning(
+            "autopilot link %s lost (silent for %.2f s)",
+            self.link_name, self._clock() - self._last_heard,
+        )  # fmt: skip
+        if self._latest is not None:
+            # the link-down sample repeats the last own state, marked by link_ok=False; there is
+            # no link-up sample: the first fresh state after it carries link_ok=True, so an old
+            # state (mode, armed, position) never comes back looking fresh
+            self._latest = replace(self._latest, t_s=self._clock(), link_ok=False)
+            self._fanout.publish(self._latest)
+
+    def _refresh_status(self) -> None:
+        """Keep `latest` truthful about armed/mode between two position samples."""
+        if self._latest is not None:
+            mode = self.mode
+            self._latest = replace(
+                self._latest, armed=self.armed, mode=mode, guided=self._is_guided(mode)
+            )
+
+    def _publish_state(
+        self,
+        *,
+        local_ned_m: tuple[float, float, float],
+        vel_ne_mps: tuple[float, float],
+        yaw_rad: float,
+        range_m: float | None,
+        range_t_s: float,
+        flavour: str,
+    ) -> None:
+        """A new own-state sample: becomes `latest` and goes to every `states()` reader."""
+        mode = self.mode
+        self._latest = state_sample(
+            t_s=self._clock(),
+            local_ned_m=local_ned_m,
+            vel_ne_mps=vel_ne_mps,
+            yaw_rad=yaw_rad,
+            range_m=range_m,
+            range_t_s=range_t_s,
+            origin_ne_m=self.origin_ne_m,
+            armed=self.armed,
+            mode=mode,
+            guided=self._is_guided(mode),
+            link_ok=self._link_ok,
+            flavour=flavour,
+        )
+        self._fanout.publish(self._latest)
+
+    async def _link_watchdog(self) -> None:
+        """Declare the link lost at last-heard + link_timeout_s (not a polling period later)."""
+        while True:
+            if not self._link_ok:
+                await self._up.wait()
+                continue
+            silent_s = self._clock() - self._last_heard
+            if silent_s >= self.link_timeout_s:
+                self._set_link(False)
+                continue
+            await asyncio.sleep(self.link_timeout_s - silent_s)

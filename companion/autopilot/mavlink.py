@@ -22,25 +22,17 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Callable, Hashable
-from dataclasses import replace
+from collections.abc import Callable, Hashable
 from typing import Any
 
 from companion.autopilot import modes
-from companion.autopilot.base import (
-    Autopilot,
-    AutopilotState,
-    StateFanout,
-    poll_until,
-    state_sample,
-)
+from companion.autopilot.base import Autopilot
 from companion.autopilot.codec import MavlinkCodec, mavlink2
 from companion.autopilot.errors import (
     AutopilotError,
     AutopilotTimeout,
     CommandRejected,
     LinkLostError,
-    SetpointError,
 )
 from companion.autopilot.signing import MavlinkSigning
 from companion.autopilot.transport import MavlinkTransport
@@ -89,7 +81,7 @@ class MavlinkAutopilot(Autopilot):
         signing: MavlinkSigning | None = None,
         clock: Callable[[], float] = time.monotonic,
     ):
-        self._init_link_options(
+        super().__init__(
             spec, link_timeout_s=link_timeout_s, state_rate_hz=state_rate_hz,
             setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
             max_speed_mps=max_speed_mps, origin_ne_m=origin_ne_m, clock=clock,
@@ -107,13 +99,6 @@ class MavlinkAutopilot(Autopilot):
         self.flavour: modes.Flavour | None = None
         self._base_mode = 0
         self._custom_mode = 0
-        self._last_heard = -math.inf
-        self._link_ok = False
-        self._up = asyncio.Event()
-        self._down = asyncio.Event()
-        self._down.set()
-        self._fanout = StateFanout()
-        self._latest: AutopilotState | None = None
         self._yaw_rad: float | None = None
         self._local: Any = None
         self._gpi: Any = None
@@ -127,7 +112,6 @@ class MavlinkAutopilot(Autopilot):
         self._setpoint_hold = False  # True: a hover the backend itself holds (never stale)
         self._tasks: list[asyncio.Task[None]] = []
         self._configure: asyncio.Task[None] | None = None
-        self.links_lost = 0
         self.setpoints_sent = 0
         self.out_of_order = 0  #: LOCAL_POSITION_NED samples older than the last one, dropped
         self.handler_errors = 0  #: messages whose handling raised (logged; should stay 0)
@@ -137,7 +121,7 @@ class MavlinkAutopilot(Autopilot):
     async def open(self) -> None:
         await self._transport.start()
         self._send_heartbeat()
-        for coro in (self._heartbeat_loop(), self._watchdog_loop(), self._setpoint_loop()):
+        for coro in (self._heartbeat_loop(), self._link_watchdog(), self._setpoint_loop()):
             self._tasks.append(asyncio.create_task(coro))
 
     async def close(self) -> None:
@@ -172,69 +156,19 @@ class MavlinkAutopilot(Autopilot):
             "links_lost": self.links_lost,
         }  # fmt: skip
 
-    # -- the interface ----------------------------------------------------------------------
+    # -- the backend's part of the interface ----------------------------------------------
 
-    @property
-    def link_ok(self) -> bool:
-        return self._link_ok
-
-    @property
-    def latest(self) -> AutopilotState | None:
-        return self._latest
-
-    async def wait_link(self, ok: bool = True, timeout_s: float | None = None) -> None:
-        event = self._up if ok else self._down
-        try:
-            await asyncio.wait_for(event.wait(), timeout_s)
-        except TimeoutError:
-            what = "come up" if ok else "go down"
-            raise AutopilotTimeout(
-                f"autopilot link {self.endpoint} did not {what} in {timeout_s:g} s"
-            ) from None
-
-    async def wait_ready(self, timeout_s: float = 10.0) -> AutopilotState:
-        deadline = self._clock() + timeout_s
-        try:
-            await self.wait_link(True, timeout_s)
-        except AutopilotTimeout:
-            hint = (
-                "is the vehicle sending to this port?"
-                if self.endpoint.listens
-                else "is the vehicle running and listening there?"
+    def _no_vehicle_hint(self) -> str:
+        refused = self._codec.refused
+        if refused:
+            return (
+                f"{refused} packets were refused by the MAVLink signature check "
+                f"({dict(self._codec.signing_stats)}): do both ends have the same key?"
             )
-            refused = self._codec.refused
-            if refused:
-                hint = (
-                    f"{refused} packets were refused by the MAVLink signature check "
-                    f"({dict(self._codec.signing_stats)}): do both ends have the same key?"
-                )
-            raise AutopilotTimeout(
-                f"no autopilot heartbeat on {self.endpoint} within {timeout_s:g} s: {hint}"
-            ) from None
-        while self._latest is None or not self._latest.link_ok:
-            if self._clock() > deadline:
-                raise AutopilotTimeout(
-                    f"autopilot on {self.endpoint} sends heartbeats but no ATTITUDE and "
-                    f"LOCAL_POSITION_NED within {timeout_s:g} s (no position estimate yet?)"
-                )
-            await asyncio.sleep(0.02)
-        return self._latest
+        return super()._no_vehicle_hint()
 
-    def states(self) -> AsyncIterator[AutopilotState]:
-        return self._fanout.stream()
-
-    async def send_velocity_ne(self, vn_mps: float, ve_mps: float, yaw_rad: float) -> None:
-        values = (vn_mps, ve_mps, yaw_rad)
-        if not all(math.isfinite(v) for v in values):
-            raise SetpointError(f"non-finite setpoint vn={vn_mps} ve={ve_mps} yaw={yaw_rad}")
-        if math.hypot(vn_mps, ve_mps) > self.max_speed_mps:
-            raise SetpointError(
-                f"setpoint speed {math.hypot(vn_mps, ve_mps):.2f} m/s is above "
-                f"max_speed_mps={self.max_speed_mps:g}"
-            )
-        if not self._link_ok:
-            raise LinkLostError(f"autopilot link {self.endpoint} is down: setpoint not sent")
-        self._setpoint = (float(vn_mps), float(ve_mps), float(yaw_rad))
+    async def _send_velocity(self, vn_mps: float, ve_mps: float, yaw_rad: float) -> None:
+        self._setpoint = (vn_mps, ve_mps, yaw_rad)
         self._setpoint_t = self._clock()
         self._setpoint_hold = False
         self._send_setpoint()
@@ -267,9 +201,7 @@ class MavlinkAutopilot(Autopilot):
         )
         await self._wait_for(lambda: not self.armed, 3.0, "the vehicle to report itself disarmed")
 
-    async def takeoff(self, height_m: float, timeout_s: float = 30.0) -> None:
-        if not (math.isfinite(height_m) and height_m > 0):
-            raise SetpointError(f"take-off height must be positive, got {height_m}")
+    async def _start_takeoff(self, height_m: float) -> None:
         flavour = self._need_flavour()
         nan = math.nan
         if flavour == "px4":
@@ -283,12 +215,9 @@ class MavlinkAutopilot(Autopilot):
             await self._command(
                 mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, 0, 0, height_m, name="NAV_TAKEOFF"
             )
-        await self._wait_for(
-            lambda: self._latest is not None and self._latest.own.height_m >= 0.95 * height_m,
-            timeout_s,
-            f"the vehicle to climb to {height_m:g} m",
-        )
-        if flavour == "px4":
+
+    async def _after_takeoff(self) -> None:
+        if self.flavour == "px4":  # PX4 ends a take-off in AUTO.LOITER; ArduPilot stays GUIDED
             await self.set_guided()
 
     async def land(self) -> None:
@@ -370,11 +299,7 @@ class MavlinkAutopilot(Autopilot):
                 return
             self._base_mode, self._custom_mode = msg.base_mode, msg.custom_mode
             self._heard()
-            if self._latest is not None:  # keep `latest` truthful between position samples
-                mode = self.mode
-                self._latest = replace(
-                    self._latest, armed=self.armed, mode=mode, guided=self._is_guided(mode)
-                )
+            self._refresh_status()
             return
         if (src_sys, src_comp) != self._target():
             return
@@ -424,34 +349,12 @@ class MavlinkAutopilot(Autopilot):
             self.endpoint, system, component, self.flavour or f"autopilot type {autopilot}",
         )  # fmt: skip
 
-    def _heard(self) -> None:
-        self._last_heard = self._clock()
-        if not self._link_ok:
-            self._set_link(True)
+    def _on_link_up(self) -> None:
+        self._start_configure()
 
-    def _set_link(self, ok: bool) -> None:
-        self._link_ok = ok
-        if ok:
-            self._down.clear()
-            self._up.set()
-            log.info("autopilot link %s up", self.endpoint)
-            self._start_configure()
-        else:
-            self.links_lost += 1
-            self._up.clear()
-            self._down.set()
-            self._local = None  # a new vehicle must report its own state before we trust it
-            self._yaw_rad = None
-            log.warning(
-                "autopilot link %s lost (silent for %.2f s)",
-                self.endpoint, self._clock() - self._last_heard,
-            )  # fmt: skip
-        if self._latest is not None and not ok:
-            # the link-down sample repeats the last own state, marked by link_ok=False; there is
-            # no link-up sample: the first fresh state after it carries link_ok=True, so an old
-            # state (mode, armed, position) never comes back looking fresh
-            self._latest = replace(self._latest, t_s=self._clock(), link_ok=False)
-            self._fanout.publish(self._latest)
+    def _on_link_down(self) -> None:
+        self._local = None  # a new vehicle must report its own state before we trust it
+        self._yaw_rad = None
 
     def _is_guided(self, mode: str) -> bool:
         return self.flavour is not None and mode == modes.GUIDED_MODE[self.flavour]
@@ -459,22 +362,15 @@ class MavlinkAutopilot(Autopilot):
     def _publish(self) -> None:
         if self._yaw_rad is None or self._local is None:
             return
-        lp, mode = self._local, self.mode
-        self._latest = state_sample(
-            t_s=self._clock(),
+        lp = self._local
+        self._publish_state(
             local_ned_m=(lp.x, lp.y, lp.z),
             vel_ne_mps=(lp.vx, lp.vy),
             yaw_rad=self._yaw_rad,
             range_m=self._range_m,
             range_t_s=self._range_t,
-            origin_ne_m=self.origin_ne_m,
-            armed=self.armed,
-            mode=mode,
-            guided=self._is_guided(mode),
-            link_ok=self._link_ok,
             flavour=self.flavour or "",
         )
-        self._fanout.publish(self._latest)
 
     # -- sending ----------------------------------------------------------------------------
 
@@ -548,16 +444,12 @@ class MavlinkAutopilot(Autopilot):
             return "check the vehicle's pre-arm messages"
         return ""
 
-    async def _wait_for(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
-        await poll_until(condition, timeout_s, what, self._clock)
-
     async def _need_global(self) -> Any:
         await self._wait_for(lambda: self._gpi is not None, 3.0, "GLOBAL_POSITION_INT")
         return self._gpi
 
     def _need_flavour(self) -> modes.Flavour:
-        if not self._link_ok:
-            raise LinkLostError(f"autopilot link {self.endpoint} is down")
+        self._need_link()
         if self.flavour is None:
             raise AutopilotError(
                 f"the vehicle on {self.endpoint} is neither ArduPilot nor PX4: cannot pick a mode"
@@ -596,18 +488,6 @@ class MavlinkAutopilot(Autopilot):
         while True:
             await asyncio.sleep(1.0)
             self._send_heartbeat()
-
-    async def _watchdog_loop(self) -> None:
-        """Declare the link lost at last-heard + link_timeout_s (not a polling period later)."""
-        while True:
-            if not self._link_ok:
-                await self._up.wait()
-                continue
-            silent_s = self._clock() - self._last_heard
-            if silent_s >= self.link_timeout_s:
-                self._set_link(False)
-                continue
-            await asyncio.sleep(self.link_timeout_s - silent_s)
 
     async def _setpoint_loop(self) -> None:
         """Keep the stream at `setpoint_rate_hz`: re-send only when nothing went out for a

@@ -16,23 +16,10 @@ import logging
 import math
 import time
 from collections.abc import AsyncIterator, Callable
-from dataclasses import replace
 from typing import Any
 
-from companion.autopilot.base import (
-    Autopilot,
-    AutopilotState,
-    StateFanout,
-    poll_until,
-    state_sample,
-)
-from companion.autopilot.errors import (
-    AutopilotError,
-    AutopilotTimeout,
-    CommandRejected,
-    LinkLostError,
-    SetpointError,
-)
+from companion.autopilot.base import Autopilot
+from companion.autopilot.errors import AutopilotError, CommandRejected, LinkLostError
 
 try:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkError
@@ -77,7 +64,7 @@ class MavsdkAutopilot(Autopilot):
     ):
         # MAVSDK's Offboard plugin streams the setpoint at its own fixed 20 Hz: the rate is
         # accepted (and checked) so both backends take the same options, but MAVSDK sets it.
-        self._init_link_options(
+        super().__init__(
             spec, link_timeout_s=link_timeout_s, state_rate_hz=state_rate_hz,
             setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
             max_speed_mps=max_speed_mps, origin_ne_m=origin_ne_m, clock=clock,
@@ -89,12 +76,6 @@ class MavsdkAutopilot(Autopilot):
         self._offboard: Any = None
         self._tasks: list[asyncio.Task[None]] = []
         self._rates: asyncio.Task[None] | None = None  # blocking MAVSDK calls: never cancelled
-        self._fanout = StateFanout()
-        self._latest: AutopilotState | None = None
-        self._link_ok = False
-        self._up, self._down = asyncio.Event(), asyncio.Event()
-        self._down.set()
-        self._last_heard = -math.inf
         self._pv: Any = None
         self._yaw_rad: float | None = None
         self._armed = False
@@ -103,7 +84,6 @@ class MavsdkAutopilot(Autopilot):
         self._range_t = -math.inf
         self._setpoint_t = -math.inf
         self._commanding = False  # True while a caller's (not our hold) setpoint is streaming
-        self.links_lost = 0
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -116,7 +96,8 @@ class MavsdkAutopilot(Autopilot):
             self._mavsdk.destroy()
             raise AutopilotError(f"MAVSDK cannot open {self.endpoint.mavsdk()}: {exc}") from exc
         self._tasks.append(asyncio.create_task(self._discover()))
-        self._tasks.append(asyncio.create_task(self._watchdog_loop()))
+        self._tasks.append(asyncio.create_task(self._link_watchdog()))
+        self._tasks.append(asyncio.create_task(self._setpoint_hold_loop()))
 
     async def close(self) -> None:
         if self._rates is not None:  # a MAVSDK call in a thread: let it end before destroy()
@@ -132,15 +113,14 @@ class MavsdkAutopilot(Autopilot):
             self._mavsdk.destroy()
             self._mavsdk = None
 
-    # -- the interface ----------------------------------------------------------------------
+    # -- the backend's part of the interface ----------------------------------------------
 
     @property
-    def link_ok(self) -> bool:
-        return self._link_ok
+    def link_name(self) -> str:
+        return self.endpoint.mavsdk()
 
-    @property
-    def latest(self) -> AutopilotState | None:
-        return self._latest
+    def _no_vehicle_hint(self) -> str:
+        return "is PX4 running, and sending to this port?"
 
     @property
     def armed(self) -> bool:
@@ -150,45 +130,10 @@ class MavsdkAutopilot(Autopilot):
     def mode(self) -> str:
         return self._mode
 
-    async def wait_link(self, ok: bool = True, timeout_s: float | None = None) -> None:
-        try:
-            await asyncio.wait_for((self._up if ok else self._down).wait(), timeout_s)
-        except TimeoutError:
-            what = "come up" if ok else "go down"
-            raise AutopilotTimeout(
-                f"autopilot link {self.endpoint.mavsdk()} did not {what} in {timeout_s:g} s"
-            ) from None
+    def _is_guided(self, mode: str) -> bool:
+        return mode == "OFFBOARD"
 
-    async def wait_ready(self, timeout_s: float = 10.0) -> AutopilotState:
-        deadline = self._clock() + timeout_s
-        try:
-            await self.wait_link(True, timeout_s)
-        except AutopilotTimeout:
-            raise AutopilotTimeout(
-                f"no PX4 autopilot on {self.endpoint.mavsdk()} within {timeout_s:g} s: "
-                "is it running, and sending to this port?"
-            ) from None
-        await self._wait_for(
-            lambda: self._latest is not None and self._latest.link_ok,
-            max(0.0, deadline - self._clock()),
-            f"a position estimate from {self.endpoint.mavsdk()}",
-        )
-        assert self._latest is not None
-        return self._latest
-
-    def states(self) -> AsyncIterator[AutopilotState]:
-        return self._fanout.stream()
-
-    async def send_velocity_ne(self, vn_mps: float, ve_mps: float, yaw_rad: float) -> None:
-        if not all(math.isfinite(v) for v in (vn_mps, ve_mps, yaw_rad)):
-            raise SetpointError(f"non-finite setpoint vn={vn_mps} ve={ve_mps} yaw={yaw_rad}")
-        if math.hypot(vn_mps, ve_mps) > self.max_speed_mps:
-            raise SetpointError(
-                f"setpoint speed {math.hypot(vn_mps, ve_mps):.2f} m/s is above "
-                f"max_speed_mps={self.max_speed_mps:g}"
-            )
-        if not self._link_ok:
-            raise LinkLostError(f"autopilot link {self.endpoint.mavsdk()} is down: not sent")
+    async def _send_velocity(self, vn_mps: float, ve_mps: float, yaw_rad: float) -> None:
         self._setpoint_t = self._clock()
         self._commanding = True
         await self._set_velocity(vn_mps, ve_mps, yaw_rad)
@@ -212,18 +157,10 @@ class MavsdkAutopilot(Autopilot):
         await self._call(self._action.kill() if force else self._action.disarm(), "disarm")
         await self._wait_for(lambda: not self._armed, 3.0, "the vehicle to report disarmed")
 
-    async def takeoff(self, height_m: float, timeout_s: float = 30.0) -> None:
-        if not (math.isfinite(height_m) and height_m > 0):
-            raise SetpointError(f"take-off height must be positive, got {height_m}")
+    async def _start_takeoff(self, height_m: float) -> None:
         self._need_link()
         await self._call(self._action.set_takeoff_altitude(height_m), "set take-off altitude")
         await self._call(self._action.takeoff(), "take-off")
-        await self._wait_for(
-            lambda: self._latest is not None and self._latest.own.height_m >= 0.95 * height_m,
-            timeout_s,
-            f"the vehicle to climb to {height_m:g} m",
-        )
-        await self.set_guided()
 
     async def land(self) -> None:
         self._need_link()
@@ -242,7 +179,7 @@ class MavsdkAutopilot(Autopilot):
 
     def _need_link(self) -> None:
         if not self._link_ok or self._system is None:
-            raise LinkLostError(f"autopilot link {self.endpoint.mavsdk()} is down")
+            raise LinkLostError(f"autopilot link {self.link_name} is down")
 
     async def _set_velocity(self, vn: float, ve: float, yaw_rad: float) -> None:
         yaw_deg = math.degrees(yaw_rad)
@@ -256,9 +193,6 @@ class MavsdkAutopilot(Autopilot):
         except MavsdkError as exc:
             result = getattr(getattr(exc, "result", None), "name", None) or str(exc)
             raise CommandRejected(what, result) from exc
-
-    async def _wait_for(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
-        await poll_until(condition, timeout_s, what, self._clock)
 
     async def _discover(self) -> None:
         system = await self._mavsdk.first_autopilot(timeout_s=-1)
@@ -300,11 +234,6 @@ class MavsdkAutopilot(Autopilot):
             except MavsdkError as exc:
                 log.warning("MAVSDK could not set a telemetry rate: %s", exc)
 
-    def _heard(self) -> None:
-        self._last_heard = self._clock()
-        if not self._link_ok:
-            self._set_link(True)
-
     def _on_pv(self, pv: Any) -> None:
         self._heard()
         self._pv = pv
@@ -323,13 +252,6 @@ class MavsdkAutopilot(Autopilot):
         self._mode = _MODES.get(name, name)
         self._refresh_status()
 
-    def _refresh_status(self) -> None:
-        """Keep `latest` truthful about armed/mode between two position samples."""
-        if self._latest is not None:
-            self._latest = replace(
-                self._latest, armed=self._armed, mode=self._mode, guided=self._mode == "OFFBOARD"
-            )
-
     def _on_range(self, ds: Any) -> None:
         if math.isfinite(ds.current_distance_m):
             self._range_m, self._range_t = float(ds.current_distance_m), self._clock()
@@ -339,53 +261,29 @@ class MavsdkAutopilot(Autopilot):
         if pv is None or yaw is None:
             return
         p, v = pv.position, pv.velocity
-        self._latest = state_sample(
-            t_s=self._clock(),
+        self._publish_state(
             local_ned_m=(p.north_m, p.east_m, p.down_m),
             vel_ne_mps=(v.north_m_s, v.east_m_s),
             yaw_rad=yaw,
             range_m=self._range_m,
             range_t_s=self._range_t,
-            origin_ne_m=self.origin_ne_m,
-            armed=self._armed,
-            mode=self._mode,
-            guided=self._mode == "OFFBOARD",
-            link_ok=self._link_ok,
             flavour="px4",
         )
-        self._fanout.publish(self._latest)
 
-    def _set_link(self, ok: bool) -> None:
-        self._link_ok = ok
-        if ok:
-            self._down.clear()
-            self._up.set()
-            log.info("autopilot link %s up", self.endpoint.mavsdk())
-            if self._rates is None or self._rates.done():
-                self._rates = asyncio.get_running_loop().create_task(self._set_rates())
-        else:
-            self.links_lost += 1
-            self._up.clear()
-            self._down.set()
-            self._pv = None
-            self._yaw_rad = None
-            log.warning("autopilot link %s lost", self.endpoint.mavsdk())
-        if self._latest is not None and not ok:
-            # no link-up sample: the first fresh state carries link_ok=True (an old state must
-            # never come back looking fresh)
-            self._latest = replace(self._latest, t_s=self._clock(), link_ok=False)
-            self._fanout.publish(self._latest)
+    def _on_link_up(self) -> None:
+        if self._rates is None or self._rates.done():
+            self._rates = asyncio.get_running_loop().create_task(self._set_rates())
 
-    async def _watchdog_loop(self) -> None:
-        period = min(0.05, self.link_timeout_s / 5)  # the setpoint hold check
+    def _on_link_down(self) -> None:
+        self._pv = None
+        self._yaw_rad = None
+
+    async def _setpoint_hold_loop(self) -> None:
+        """A setpoint the caller stopped refreshing for setpoint_hold_s: brake, offboard off."""
+        period = min(0.05, self.setpoint_hold_s / 5)
         while True:
-            wait_s = period
-            if self._link_ok:  # wake at last-heard + link_timeout_s at the latest
-                wait_s = min(wait_s, self._last_heard + self.link_timeout_s - self._clock())
-            await asyncio.sleep(max(0.0, wait_s))
+            await asyncio.sleep(period)
             now = self._clock()
-            if self._link_ok and now - self._last_heard >= self.link_timeout_s:
-                self._set_link(False)
             if self._commanding and now - self._setpoint_t > self.setpoint_hold_s:
                 self._commanding = False
                 log.warning(
