@@ -10,8 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-EXIT_BAD_CONFIG = 2
-EXIT_CANNOT_START = 3
+EXIT_BAD_CONFIG = 2  #: the other exit codes are the daemon's (companion.daemon.EXIT_*)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

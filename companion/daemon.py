@@ -1,15 +1,16 @@
 """The companion daemon: the asyncio shell that wires autopilot, radio and the core Brain together.
 
 Start-up in order, torn down in reverse (aiohttp cleanup-context style): flight log, autopilot
-link (fail fast if no vehicle), optional take-off, radio driver, Brain, loops. Loops:
+link (fail fast if no vehicle), radio (`companion.radio_link`), Brain, and only then, with
+everything that can fail at start checked, the optional take-off; then the loops. Loops:
 
 - state: every own-state sample from the autopilot (logged; link loss/return noticed here);
 - transmit: own state on the radio at `rates.radio_hz` (never a stale state);
-- receive: decode + authenticate + replay-check each frame (rejects counted per reason), step
-  the Brain at once with what arrived and stream the resulting setpoint (low latency);
-- sanity: an own-state sample or a decoded neighbour message (with its RSSI / range) with NaN,
-  infinite or physically absurd values, or an own state older than the last, never reaches the Brain
-  (`companion.core.sanity`; counted in `own_state_rejected` / `rejected["implausible"]`);
+- receive: each burst of frames goes through `companion.admission` (decode, authenticate,
+  replay-check, own echoes, physically absurd messages: rejects counted per reason), then the
+  Brain steps at once with what arrived and the resulting setpoint streams (low latency);
+- sanity: an own-state sample with NaN, infinite or physically absurd values, or older than the
+  last, never reaches the Brain (`companion.core.sanity`; counted in `own_state_rejected`);
 - control: step the Brain at `rates.control_hz` and stream the setpoint (the task rule runs on
   even without receptions); the watchdog lives here: no setpoint goes out unless the link is up,
   the vehicle is in its guided mode and the state it was computed from is fresh;
@@ -17,7 +18,8 @@ link (fail fast if no vehicle), optional take-off, radio driver, Brain, loops. L
 
 SIGINT/SIGTERM stop the loops, then the configured shutdown action (land / hold / handback)
 runs while the autopilot link is still open. A radio failure restarts the driver with back-off;
-the daemon never exits for it. Imports stay light (no matplotlib/scipy/filterpy).
+the daemon never exits for it. What cannot be had at start raises `DaemonStartError` (exit code
+EXIT_CANNOT_START). Imports stay light (no matplotlib/scipy/filterpy).
 """
 
 from __future__ import annotations
@@ -29,14 +31,13 @@ import logging
 import math
 import signal
 import time
-from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from companion import protocol
+from companion.admission import FrameAdmission
 from companion.autopilot import Autopilot, AutopilotState, open_autopilot
 from companion.autopilot.errors import (
     AutopilotError,
@@ -47,72 +48,24 @@ from companion.autopilot.errors import (
 from companion.config import CompanionConfig
 from companion.core.brain import BrainDiagnostics, NeighbourDiagnostics
 from companion.core.frames import body_to_ne
-from companion.core.sanity import (
-    measurement_problem,
-    message_problem,
-    own_state_problem,
-)
+from companion.core.sanity import own_state_problem
 from companion.core.types import NeighbourMessage, Reception, VelocityCommand
-from companion.errors import (
-    CompanionError,
-    DaemonError,
-    MessageAuthError,
-    MessageDecodeError,
-    MessageLengthError,
-    MessageReplayError,
-    MessageVersionError,
-    VehicleNotFoundError,
-)
+from companion.errors import CompanionError, DaemonError, DaemonStartError, VehicleNotFoundError
 from companion.flightlog import FlightLog, FlightLogError, RejectRecorder
 from companion.keys import swarm_codec
+from companion.radio_link import RadioLink
+from companion.stats import DaemonStats
 from radio_drivers import open_radio
-from radio_drivers.base import Frame, RadioDriver
+from radio_drivers.base import RadioDriver
 from radio_drivers.errors import RadioError
 
 log = logging.getLogger(__name__)
 
 EXIT_OK = 0
-EXIT_CANNOT_START = 3
 EXIT_FAILED = 1
+EXIT_CANNOT_START = 3  #: `swarmlink fly` could not start (no vehicle, no radio, no log)
 
-_REJECT_REASONS: tuple[tuple[type[MessageDecodeError], str], ...] = (
-    (MessageLengthError, "length"),
-    (MessageVersionError, "version"),
-    (MessageAuthError, "auth"),
-    (MessageReplayError, "replay"),
-)
-_RADIO_BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)
-_MAX_FRAMES_PER_BATCH = 256
-_RADIO_SEND_TIMEOUT_S = 1.0  #: a send taking longer means a hung driver
-
-
-def _reject_reason(exc: MessageDecodeError) -> str:
-    for cls, reason in _REJECT_REASONS:
-        if isinstance(exc, cls):
-            return reason
-    return "malformed"
-
-
-@dataclass
-class DaemonStats:
-    """Counters a running daemon keeps (also logged to the flight log on /reject and /event)."""
-
-    states: int = 0
-    transmitted: int = 0
-    received: int = 0
-    rejected: Counter[str] = field(default_factory=Counter)
-    own_state_rejected: Counter[str] = field(default_factory=Counter)  #: per sanity reason
-    own_echoes: int = 0
-    brain_steps: int = 0
-    setpoints: int = 0
-    setpoints_withheld: Counter[str] = field(default_factory=Counter)
-    brain_ignored: int = 0
-    brain_no_slot: int = 0
-    brain_gated: int = 0
-    brain_resets: int = 0
-    links_lost: int = 0
-    radio_restarts: int = 0
-    link_detection_delays_s: list[float] = field(default_factory=list)
+__all__ = ["EXIT_CANNOT_START", "EXIT_FAILED", "EXIT_OK", "Daemon", "DaemonStats", "main"]
 
 
 class Daemon:
@@ -146,7 +99,10 @@ class Daemon:
         self.flightlog: FlightLog | None = None
         self.rejects: RejectRecorder | None = None  #: rate-limits /reject records (floods)
         self.autopilot: Autopilot | None = None
-        self.radio: RadioDriver | None = None
+        self.radio_link = RadioLink(
+            lambda: self._radio_factory(cfg), cfg.radio_spec, stats=self.stats, event=self._event
+        )
+        self.admission: FrameAdmission | None = None  #: built once the flight log is open
         self.brain: Any = None
         self.codec = swarm_codec(
             cfg.key_file, node_id=cfg.node_id, allowed_senders=cfg.allowed_senders,
@@ -162,7 +118,11 @@ class Daemon:
         self._held_yaw_rad: float | None = None
         self._pending: list[Reception] = []
         self._last_step_s = -math.inf
-        self._radio_ok = asyncio.Event()
+
+    @property
+    def radio(self) -> RadioDriver | None:
+        """The radio driver in use right now (a new one after each restart)."""
+        return self.radio_link.radio
 
     # -- public -----------------------------------------------------------------------------
 
@@ -176,23 +136,29 @@ class Daemon:
     async def run(self, duration_s: float | None = None) -> None:
         """Start everything in order, run until `stop()` (or `duration_s`), tear down in reverse.
 
-        Raises VehicleNotFoundError / DaemonError when it cannot start.
+        Raises DaemonStartError (VehicleNotFoundError for the autopilot) when it cannot start,
+        always before it arms or commands the vehicle; DaemonError when a loop fails later.
         """
         async with contextlib.AsyncExitStack() as stack:
             t0 = self.clock()
             self.flightlog = self._open_log(t0)
             stack.callback(self._close_log)
+            self.admission = FrameAdmission(
+                self.codec, self.cfg.node_id, self.sanity_limits, stats=self.stats,
+                flightlog=self.flightlog, rejects=self.rejects,
+            )  # fmt: skip
             self.autopilot = await self._start_autopilot(stack)
             tasks: list[asyncio.Task[None]] = []
             stack.push_async_callback(self._cancel, tasks)
             tasks.append(asyncio.create_task(self._state_loop(), name="state"))
+            # everything else that can fail at start, before the vehicle is touched
+            stack.push_async_callback(self.radio_link.close)
+            await self._open_radio()
+            self.brain = self._start_brain()
             # from here on, however the run ends (a failed take-off too), the vehicle is left
             # with the configured shutdown action
             stack.push_async_callback(self._shutdown_action)
             await self._maybe_take_off()
-            self.radio = await self._open_radio()
-            stack.push_async_callback(self._close_radio)
-            self.brain = self._brain_factory(self.cfg)
             self._event("started", f"node {self.cfg.node_id} flying", config=self._summary())
             for name, coro in (
                 ("transmit", self._transmit_loop()),
@@ -243,7 +209,7 @@ class Daemon:
                 clock_t_s=t_s,
             )
         except FlightLogError as exc:
-            raise DaemonError(f"cannot start: {exc}") from exc
+            raise DaemonStartError(f"cannot start: {exc}") from exc
         self.rejects = RejectRecorder(flog, per_s=self.cfg.log.max_rejects_per_s)
         return flog
 
@@ -283,25 +249,23 @@ class Daemon:
             await ap.takeoff(flight.takeoff_height_m, flight.takeoff_timeout_s)
         except AutopilotError as exc:
             self._event("takeoff_failed", str(exc))
-            raise DaemonError(f"cannot start: take-off failed: {exc}") from exc
+            raise DaemonStartError(f"cannot start: take-off failed: {exc}") from exc
         self._event("airborne", f"at {flight.takeoff_height_m:g} m")
 
-    async def _open_radio(self) -> RadioDriver:
+    async def _open_radio(self) -> None:
         try:
-            radio = self._radio_factory(self.cfg)
-            await radio.open()
+            await self.radio_link.open()
         except RadioError as exc:
             self._event("radio_error", str(exc))
-            raise DaemonError(f"cannot start: radio {self.cfg.radio_spec}: {exc}") from exc
-        self._radio_ok.set()
-        self._event("radio_up", self.cfg.radio_spec, measures_rssi=radio.capabilities.measures_rssi,
-                    measures_range=radio.capabilities.measures_range)  # fmt: skip
-        return radio
+            raise DaemonStartError(f"cannot start: radio {self.cfg.radio_spec}: {exc}") from exc
 
-    async def _close_radio(self) -> None:
-        if self.radio is not None:
-            with contextlib.suppress(RadioError):
-                await self.radio.close()
+    def _start_brain(self) -> Any:
+        """Build (and so warm up: compiled kernels, slot arrays) the Brain, before any arming."""
+        try:
+            return self._brain_factory(self.cfg)
+        except (CompanionError, ValueError, ImportError, OSError) as exc:
+            self._event("brain_error", str(exc))
+            raise DaemonStartError(f"cannot start: the Brain: {exc}") from exc
 
     async def _shutdown_action(self) -> None:
         """Land, hold or hand back as configured; the link may be gone (the vehicle then
@@ -423,8 +387,7 @@ class Daemon:
             if next_t < self.clock() - period:  # fell behind (suspended): do not burst
                 next_t = self.clock()
             state = self._fresh_state(self.clock())
-            radio = self.radio
-            if state is None or radio is None or not self._radio_ok.is_set():
+            if state is None or not self.radio_link.ok.is_set():
                 continue
             own = state.own
             flags = protocol.MessageFlags.ESTIMATE_OK
@@ -443,90 +406,24 @@ class Daemon:
             )
             self._seq = protocol.next_sequence(self._seq, time.time())  # follows the wall clock
             try:
-                async with asyncio.timeout(_RADIO_SEND_TIMEOUT_S):  # never swallows a cancel
-                    await radio.send(self.codec.encode(msg))
-                self.stats.transmitted += 1
+                payload = self.codec.encode(msg)
             except CompanionError as exc:  # a state the wire cannot carry (absurd values)
                 self._event("tx_refused", str(exc))
-            except RadioError as exc:
-                log.warning("radio send failed: %s", exc)  # the receive loop restarts it
-            except TimeoutError:  # a hung driver: fail it, so the receive loop restarts it
-                self._event("radio_error", f"send hung for {_RADIO_SEND_TIMEOUT_S:g} s")
-                radio._fail(TimeoutError(f"send hung for {_RADIO_SEND_TIMEOUT_S:g} s"))
+                continue
+            if await self.radio_link.send(payload):
+                self.stats.transmitted += 1
 
     async def _receive_loop(self) -> None:
-        attempt = 0
-        while True:
-            radio = self.radio
-            assert radio is not None
-            try:
-                while True:
-                    frame = await radio.recv()
-                    frames = [frame]
-                    while radio.pending() and len(frames) < _MAX_FRAMES_PER_BATCH:
-                        frames.append(await radio.recv())  # a burst: decoded together
-                    await self._on_frames(frames)
-                    attempt = 0
-                    await asyncio.sleep(0)  # a flood of frames must not starve the control loop
-            except RadioError as exc:
-                self._radio_ok.clear()
-                self._event("radio_error", f"{exc}; restarting the radio driver")
-                log.warning("radio failed (%s): restarting", exc)
-                await self._close_radio()
-            # restart with back-off; neighbours age out in the Brain meanwhile
-            while True:
-                delay = _RADIO_BACKOFF_S[min(attempt, len(_RADIO_BACKOFF_S) - 1)]
-                attempt += 1
-                await asyncio.sleep(delay)
-                try:
-                    self.radio = self._radio_factory(self.cfg)
-                    await self.radio.open()
-                except RadioError as exc:
-                    self._event("radio_error", f"reopen failed: {exc}")
-                    continue
-                self.stats.radio_restarts += 1
-                self._radio_ok.set()
-                self._event("radio_up", f"{self.cfg.radio_spec} (restart {attempt})")
-                break
+        """Each burst the radio link delivers: admitted, then fused (a restart happens inside)."""
+        admission = self.admission
+        assert admission is not None
+        async for frames in self.radio_link.bursts():
+            await self._on_receptions(admission.admit(frames))
+            await asyncio.sleep(0)  # a flood of frames must not starve the control loop
 
-    async def _on_frames(self, frames: list[Frame]) -> None:
-        flog, rejects = self.flightlog, self.rejects
-        assert flog is not None and rejects is not None
-        receptions = []
-        for frame in frames:
-            try:
-                msg = self.codec.decode(frame.payload)
-            except MessageDecodeError as exc:
-                reason = _reject_reason(exc)
-                count = self.stats.rejected[reason] = self.stats.rejected[reason] + 1
-                if not rejects.admit(frame.rx_time_s, reason, exc.reason, count, frame.source):
-                    continue  # a flood: counted in the next summary record
-                flog.write("/reject", frame.rx_time_s, {
-                    "reason": reason, "count": self.stats.rejected[reason],
-                    "link_address": frame.source, "message": str(exc), "why": exc.reason,
-                })  # fmt: skip
-                continue
-            if msg.sender_id == self.cfg.node_id:
-                self.stats.own_echoes += 1
-                continue
-            problem = message_problem(msg, self.sanity_limits) or measurement_problem(
-                frame.rssi_dbm, frame.range_m, self.sanity_limits
-            )
-            if problem is not None:  # well-formed and authentic, but physically absurd
-                count = self.stats.rejected["implausible"] = self.stats.rejected["implausible"] + 1
-                if not rejects.admit(frame.rx_time_s, "implausible", problem, count, frame.source):
-                    continue
-                flog.write("/reject", frame.rx_time_s, {
-                    "reason": "implausible", "count": self.stats.rejected["implausible"],
-                    "link_address": frame.source, "why": problem, "message": (
-                        f"sender {msg.sender_id} seq {msg.seq}: v=({msg.vx_body_mps}, "
-                        f"{msg.vy_body_mps}) yaw={msg.yaw_rad} h={msg.height_m} "
-                        f"rssi={frame.rssi_dbm} range={frame.range_m}"
-                    ),
-                })  # fmt: skip
-                continue
-            self.stats.received += 1
-            receptions.append(Reception(msg, frame.rx_time_s, frame.rssi_dbm, frame.range_m))
+    async def _on_receptions(self, receptions: list[Reception]) -> None:
+        flog = self.flightlog
+        assert flog is not None
         if not receptions:
             return
         try:
@@ -763,12 +660,12 @@ def main(
             loop.add_signal_handler(sig, daemon.stop, f"signal {signal.Signals(sig).name}")
         try:
             await daemon.run(duration_s)
-        except VehicleNotFoundError as exc:
+        except DaemonStartError as exc:
             log.error("%s", exc)
             return EXIT_CANNOT_START
         except DaemonError as exc:
             log.error("%s", exc)
-            return EXIT_CANNOT_START if "cannot start" in str(exc) else EXIT_FAILED
+            return EXIT_FAILED
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

@@ -12,8 +12,9 @@
         └── MessageReplayError                a sequence number this receiver has already seen
             └── MessageStaleError             a sequence number too far from the wall clock
     ConfigError (also ValueError)             a daemon configuration that cannot be used (config.py)
-    DaemonError                               the daemon cannot start or keep flying (daemon.py)
-    └── VehicleNotFoundError                  no autopilot answered within the connect timeout
+    DaemonError                               the daemon cannot keep flying (daemon.py)
+    └── DaemonStartError                      the daemon cannot start (`swarmlink fly` exits 3)
+        └── VehicleNotFoundError              no autopilot heartbeat / position in time
 
 `companion.protocol.decode` raises only `MessageDecodeError` subclasses, whatever bytes it is given.
 Each carries a `reason` (one of `companion.protocol.REJECT_REASONS`, e.g. "bad_tag",
@@ -101,5 +102,13 @@ class DaemonError(CompanionError):
     """The companion daemon cannot start, or cannot keep flying safely."""
 
 
-class VehicleNotFoundError(DaemonError):
-    """No autopilot heartbeat within the connect timeout (wrong endpoint, vehicle off)."""
+class DaemonStartError(DaemonError):
+    """Something the daemon needs could not be had at start (log, autopilot, radio, take-off).
+
+    Raised before the daemon commands anything; `swarmlink fly` exits with EXIT_CANNOT_START.
+    """
+
+
+class VehicleNotFoundError(DaemonStartError):
+    """No autopilot heartbeat within the connect timeout (wrong endpoint, vehicle off), or no
+    position from it within the position timeout."""

@@ -11,7 +11,8 @@ how strong (`rssi_dbm`) or how far (`range_m`) the sender was, when the medium m
 A subclass implements `capabilities`, `_open`, `_close` and `_send`, and hands received frames
 to `_deliver` (from the event loop) or `_deliver_threadsafe` (from a library's own thread). The
 base class owns the bounded receive queue (the oldest frame is dropped when full, and counted),
-background tasks (a task that dies fails the driver: the reader gets a RadioLinkError), the set
+background tasks (a task that dies fails the driver, as `fail()` does: the reader gets a
+RadioLinkError), the set
 of peers a medium can see (`peers`, `wait_peers`), and translating unexpected exceptions raised
 while opening or sending into `RadioLinkError`.
 """
@@ -307,10 +308,14 @@ class RadioDriver(abc.ABC):
             raise
         except Exception as exc:
             log.error("%r: background task failed: %s", self, exc)
-            self._fail(exc)
+            self.fail(exc)
 
-    def _fail(self, exc: BaseException) -> None:
-        """Mark the driver failed: readers and senders get a RadioLinkError from now on."""
+    def fail(self, exc: BaseException) -> None:
+        """Mark the driver failed: readers and senders get a RadioLinkError from now on.
+
+        Public so that a user of the driver can fail it too (e.g. a send that hung): its reader
+        then sees a RadioLinkError and can restart the driver. Call on the event loop.
+        """
         if self._failure is None:
             self._failure = exc
         self._notify()

@@ -168,7 +168,7 @@ class LinkTrackDriver(RadioDriver):
             self._read_loop()
         except Exception as exc:  # noqa: BLE001 - report any bug to the driver's users
             log.exception("LinkTrack reader on %s died", self.port)
-            self._call_threadsafe(self._fail, exc)
+            self._call_threadsafe(self.fail, exc)
 
     def _read_loop(self) -> None:
         decoder = NLinkDecoder(stats=self._decoder_stats)

@@ -213,7 +213,7 @@ def test_fly_follows_commands_and_vehicle_stops_3s_after_sigkill(tmp_path, procs
     log_path = tmp_path / "flight-1.mcap"
     cmds, states = _topics(log_path, "/command"), _topics(log_path, "/own_state")
     events = [e["kind"] for e in _topics(log_path, "/event")]
-    assert _in_order(events, ["link_up", "guided", "armed", "airborne", "radio_up"]), events
+    assert _in_order(events, ["link_up", "radio_up", "guided", "armed", "airborne"]), events
     assert len(cmds) > 20 and len(states) > 40
     assert all(c["state_age_s"] <= 0.5 for c in cmds)
     followed = 0
@@ -352,7 +352,7 @@ async def test_radio_failure_restarts_the_driver_and_the_daemon_flies_on(tmp_pat
         await neighbour.open()
         await heard_after(3)
         first = daemon.radio
-        first._fail(RuntimeError("USB dongle unplugged"))  # what a driver does when it dies
+        first.fail(RuntimeError("USB dongle unplugged"))  # what a driver does when it dies
         deadline = time.monotonic() + 30.0
         while daemon.stats.radio_restarts < 1:
             assert not run.done() and time.monotonic() < deadline, daemon.stats
@@ -401,7 +401,7 @@ async def test_daemon_flies_px4_through_the_mavsdk_backend(tmp_path, procs):
     await Daemon(cfg).run(duration_s=3.0)
     log_path = tmp_path / "flight-1.mcap"
     kinds = [e["kind"] for e in _topics(log_path, "/event")]
-    assert _in_order(kinds, ["link_up", "guided", "armed", "airborne", "radio_up", "started",
+    assert _in_order(kinds, ["link_up", "radio_up", "guided", "armed", "airborne", "started",
                              "stopping", "shutdown_action"]), kinds  # fmt: skip
     assert not [k for k in kinds if "fail" in k or "error" in k], kinds
     # handed back in PX4's Hold (AUTO.LOITER), as the vehicle itself reported
@@ -415,6 +415,47 @@ async def test_daemon_flies_px4_through_the_mavsdk_backend(tmp_path, procs):
         s for s in flying if abs(math.hypot(s["vx_body_mps"], s["vy_body_mps"]) - 0.5) < 0.1
     ]
     assert len(cruising) >= 0.5 * len(flying)  # the nominal 0.5 m/s, apart from turns
+
+
+def test_a_radio_that_cannot_open_never_arms_the_vehicle(tmp_path, procs):
+    # start-up order: with arm_and_takeoff, everything that can fail at start (log, keys,
+    # radio, Brain) is checked before the vehicle is touched; a zenoh radio with no router
+    port = free_port(socket.SOCK_DGRAM)
+    procs.vehicle(port)
+    nowhere = free_port(socket.SOCK_STREAM)
+    cfg = _config(
+        tmp_path, port, radio={"spec": f"zenoh:solo/1?connect=tcp/127.0.0.1:{nowhere}&timeout_s=1"}
+    )
+    obs = Observer(port)
+    heartbeats: list[int] = []
+    done = threading.Event()
+
+    def watch() -> None:  # every vehicle heartbeat while the daemon tries to start
+        while not done.is_set():
+            obs.ping()
+            hb = obs.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if hb is not None and hb.get_srcComponent() == 1:
+                heartbeats.append(hb.base_mode)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        cfg_path = write_config(cfg, tmp_path / "drone.toml")
+        proc = subprocess.run(
+            [sys.executable, "-m", "swarmlink", "fly", "--config", str(cfg_path)],
+            capture_output=True, text=True, env=ENV, timeout=60,
+        )  # fmt: skip
+        time.sleep(1.5)  # a heartbeat after the daemon is gone: still disarmed
+    finally:
+        done.set()
+        watcher.join(5.0)
+        obs.close()
+    assert proc.returncode == 3, proc.stderr
+    assert "cannot start: radio zenoh:solo/1" in proc.stderr and "cannot reach" in proc.stderr
+    armed_flag = obs.mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert len(heartbeats) >= 2 and not [b for b in heartbeats if b & armed_flag], heartbeats
+    kinds = [e["kind"] for e in _topics(tmp_path / "flight-1.mcap", "/event")]
+    assert kinds == ["link_up", "radio_error"], kinds  # no guided, armed, take-off or action
 
 
 async def test_a_failed_takeoff_still_ends_with_the_shutdown_action(tmp_path, procs):

@@ -54,7 +54,7 @@ class FaultyZenohDriver(ZenohDriver):
     def _inject_raise(self) -> None:
         print("faulty radio: injected raise", flush=True)
         FaultyZenohDriver.unplugged_until_s = time.monotonic() + UNPLUGGED_S
-        self._fail(RuntimeError("injected fault: the radio raised"))
+        self.fail(RuntimeError("injected fault: the radio raised"))
 
     def _inject_hang(self) -> None:
         print("faulty radio: injected hang", flush=True)
