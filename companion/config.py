@@ -2,7 +2,8 @@
 
 A bad file never half-starts a drone: `load_config` raises `ConfigError` whose message names every
 offending field (`safety.max_speed_mps: ...`) and what is wrong with it; the CLI exits 2 on it.
-`drone_config(i, ...)` and `to_toml(cfg)` let the simulator generate configs for drone i.
+`drone_config(i, ...)` and `to_toml(cfg)` let the simulator generate configs for drone i. Reading,
+error formatting and writing are `companion.configfile`'s; key files are `companion.keys`'s.
 Relative paths in a file (key file, flight log) are taken relative to that file's directory.
 """
 
@@ -10,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -19,14 +19,15 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
-    ValidationError,
     ValidationInfo,
     field_validator,
     model_validator,
 )
 
+from companion import configfile
 from companion.core.sanity import SanityLimits
 from companion.errors import ConfigError
+from companion.keys import load_swarm_keys
 
 __all__ = [
     "ArenaConfig",
@@ -42,11 +43,9 @@ __all__ = [
     "SafetyConfig",
     "SanityConfig",
     "TaskConfig",
-    "check_key_file",
     "drone_config",
     "load_config",
     "parse_config",
-    "read_swarm_key",
     "to_toml",
     "write_config",
 ]
@@ -371,26 +370,6 @@ class LogConfig(_Section):
         return value if value.is_absolute() or base is None else Path(base) / value
 
 
-def check_key_file(path: Path) -> Path:
-    """Refuse a key file that is missing, not a file, or readable/writable by group or others."""
-    from companion.keys import check_key_file_mode  # KeyFileError is a ValueError: pydantic's
-
-    check_key_file_mode(path)
-    read_swarm_key(path)
-    return path
-
-
-def read_swarm_key(path: Path) -> bytes:
-    """The current swarm key in `path` (formats and rotation: companion/keys.py)."""
-    from companion.keys import parse_swarm_keys
-
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"cannot read key file {path}: {exc.strerror}") from exc
-    return parse_swarm_keys(data, f"key file {path}").current
-
-
 class CompanionConfig(_Section):
     """Everything one drone's daemon needs; see configs/companion.example.toml."""
 
@@ -425,7 +404,8 @@ class CompanionConfig(_Section):
         base = (info.context or {}).get("base_dir")
         if not value.is_absolute() and base is not None:
             value = Path(base) / value
-        return check_key_file(value)
+        load_swarm_keys(value)  # mode and contents; KeyFileError is a ValueError: pydantic's
+        return value
 
     @model_validator(mode="after")
     def _consistent(self) -> CompanionConfig:
@@ -509,50 +489,24 @@ class CompanionConfig(_Section):
         return Path(text.replace("{utc}", utc_stamp))
 
 
-def _format_errors(exc: ValidationError, source: str) -> str:
-    lines = [f"{source}: {exc.error_count()} problem(s) in the configuration:"]
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = err["msg"].removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key (typo? see configs/companion.example.toml)"
-        elif err["type"] == "missing":
-            msg = "required key is missing"
-        got = err.get("input")
-        shown = (
-            ""
-            if err["type"] in ("missing", "extra_forbidden")
-            or isinstance(got, dict)
-            or repr(got) in msg
-            else f" (got {got!r})"
-        )
-        lines.append(f"  {loc}: {msg}{shown}")
-    return "\n".join(lines)
+#: where every key of a daemon configuration is documented (named in "unknown key" errors)
+KEYS_DOC = "configs/companion.example.toml"
 
 
 def parse_config(
     data: Mapping[str, Any], *, base_dir: Path | None = None, source: str = "<config>"
 ) -> CompanionConfig:
     """Validate a mapping (parsed TOML) into a `CompanionConfig`; raises `ConfigError`."""
-    try:
-        return CompanionConfig.model_validate(dict(data), context={"base_dir": base_dir})
-    except ValidationError as exc:
-        raise ConfigError(_format_errors(exc, source)) from None
+    return configfile.validate(
+        CompanionConfig, data, error=ConfigError, source=source, keys_doc=KEYS_DOC,
+        context={"base_dir": base_dir},
+    )  # fmt: skip
 
 
 def load_config(path: str | Path) -> CompanionConfig:
     """Read and validate a TOML config file; raises `ConfigError` naming each bad field."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the configuration: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text: {exc.reason}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = configfile.read_toml(path, ConfigError, "configuration")
     return parse_config(data, base_dir=path.resolve().parent, source=str(path))
 
 
@@ -569,37 +523,13 @@ def drone_config(node_id: int, **overrides: Any) -> CompanionConfig:
     return parse_config(data, source=f"drone_config({node_id})")
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ValueError(f"cannot write non-finite {value} to TOML")
-        return repr(value)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, Path):
-        value = str(value.absolute())
-    if isinstance(value, str):
-        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
-        return f'"{escaped}"'
-    raise TypeError(f"no TOML form for {type(value).__name__}")
-
-
 def to_toml(cfg: CompanionConfig) -> str:
     """The config as TOML text that `load_config` reads back to the same meaning.
 
     Paths are written absolute (relative ones taken from the current directory), so the file
-    means the same wherever it is written.
+    means the same wherever it is written (`companion.configfile.dumps`).
     """
-    dumped = cfg.model_dump(exclude_none=True)
-    top = [f"{k} = {_toml_value(v)}" for k, v in dumped.items() if not isinstance(v, dict)]
-    out = top[:]
-    for key, value in dumped.items():
-        if isinstance(value, dict):
-            out.append(f"\n[{key}]")
-            out.extend(f"{k} = {_toml_value(v)}" for k, v in value.items())
-    return "\n".join(out) + "\n"
+    return configfile.dumps(cfg)
 
 
 def write_config(cfg: CompanionConfig, path: str | Path) -> Path:

@@ -12,22 +12,24 @@ The file (see configs/campaigns/paper.toml for a documented example)::
 
 `sim` keys are `batch.SimParams` fields, `channel` keys `channel.ChannelParams` fields, `brain`
 keys `BrainParams` fields (nested tables for nested parameter groups). Unknown keys and bad values
-fail with a message naming them. A run's seed depends on (campaign seed, configuration, team
-size, run index) but not on the variant, so variants are compared on the same noise.
+fail with a message naming every one of them (`companion.configfile`). A run's seed depends on
+(campaign seed, configuration, team size, run index) but not on the variant, so variants are
+compared on the same noise.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
 
+from companion import configfile
+from companion.configfile import merge_overrides
 from sitl_harness.batch.simulator import Cell, SimParams, validate_brain_overrides
 from sitl_harness.channel import ChannelParams
 from sitl_harness.errors import CampaignConfigError, ParameterError
@@ -115,81 +117,90 @@ def run_seed(campaign_seed: int, config: int, team_size: int, run: int) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> 1)
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def _build(kind: type, values: dict[str, Any], where: str) -> Any:
+def _build(kind: type, values: dict[str, Any]) -> Any:
+    """`kind(**values)` for a parameter dataclass; ValueError names an unknown or bad key."""
     names = {f.name for f in dataclasses.fields(kind)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise CampaignConfigError(
-            f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(names))})"
-        )
+        raise ValueError(f"unknown key {unknown[0]!r} (known: {', '.join(sorted(names))})")
     try:
         return kind(**values)
-    except (TypeError, ValueError) as exc:
-        raise CampaignConfigError(f"{where}: {exc}") from exc
+    except TypeError as exc:
+        raise ValueError(str(exc)) from exc
+
+
+#: where the campaign file's keys are documented (named in "unknown key" errors)
+CAMPAIGN_KEYS_DOC = "configs/campaigns/paper.toml"
 
 
 def load_campaign(path: str | Path, variants: Sequence[str] | None = None) -> Campaign:
-    """Read and validate a campaign file; raises CampaignConfigError naming the bad key."""
+    """Read and validate a campaign file; CampaignConfigError names every bad key."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise CampaignConfigError(f"{path}: no such campaign file") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignConfigError(f"{path}: not valid TOML: {exc}") from exc
-    try:
-        spec = CampaignFile.model_validate(raw)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"])
-        raise CampaignConfigError(f"{path}: {loc}: {first['msg']}") from exc
+    raw = configfile.read_toml(path, CampaignConfigError, "campaign")
+    spec = configfile.validate(
+        CampaignFile, raw, error=CampaignConfigError, source=str(path), what="campaign",
+        keys_doc=CAMPAIGN_KEYS_DOC,
+    )  # fmt: skip
+    problems: list[str] = []
+    tasks = _expand(spec, variants, problems)
+    if problems:
+        raise CampaignConfigError(
+            "\n".join([f"{path}: {len(problems)} problem(s) in the campaign:"] + problems)
+        )
+    return Campaign(path, spec, tuple(tasks))
 
+
+def _expand(
+    spec: CampaignFile, variants: Sequence[str] | None, problems: list[str]
+) -> list[CellTask]:
+    """The cells of `spec` (variants `variants`, default: every non-optional one); every
+    problem found is appended to `problems` as an indented `  field: message` line."""
     configs = {c.id: c for c in spec.configs}
     if len(configs) != len(spec.configs):
-        raise CampaignConfigError(f"{path}: configs: configuration ids must be unique")
+        problems.append("  configs: configuration ids must be unique")
     base = spec.campaign.baseline
     if base is not None and base not in spec.variants:
-        raise CampaignConfigError(f"{path}: campaign.baseline: no variant named {base!r}")
+        problems.append(f"  campaign.baseline: no variant named {base!r}")
     if variants is None:
         chosen = [name for name, v in spec.variants.items() if not v.optional]
     else:
         chosen = list(variants)
+    known = ", ".join(spec.variants)
     for name in chosen:
         if name not in spec.variants:
-            known = ", ".join(spec.variants)
-            raise CampaignConfigError(f"{path}: no variant named {name!r} (known: {known})")
-
+            problems.append(f"  --variants: no variant named {name!r} (known: {known})")
     tasks = []
-    for name in chosen:
+    for name in (n for n in chosen if n in spec.variants):
         v = spec.variants[name]
+        where = f"variants.{name}"
         if v.compare_to is not None and v.compare_to not in spec.variants:
-            raise CampaignConfigError(
-                f"{path}: variants.{name}.compare_to: no variant named {v.compare_to!r}"
-            )
-        where = f"{path}: variants.{name}"
-        sim = _build(SimParams, _merge(spec.defaults.sim, v.sim), f"{where}.sim")
-        channel = _build(
-            ChannelParams, _merge(spec.defaults.channel, v.channel), f"{where}.channel"
-        )
-        brain = _merge(spec.defaults.brain, v.brain)
+            problems.append(f"  {where}.compare_to: no variant named {v.compare_to!r}")
+        try:
+            sim = _build(SimParams, merge_overrides(spec.defaults.sim, v.sim))
+        except ValueError as exc:
+            problems.append(f"  {where}.sim: {exc}")
+            sim = None
+        try:
+            channel = _build(ChannelParams, merge_overrides(spec.defaults.channel, v.channel))
+        except ValueError as exc:
+            problems.append(f"  {where}.channel: {exc}")
+            channel = None
+        brain = merge_overrides(spec.defaults.brain, v.brain)
         for cid in v.configs if v.configs is not None else list(configs):
             if cid not in configs:
-                raise CampaignConfigError(f"{where}.configs: no configuration with id {cid}")
+                problems.append(f"  {where}.configs: no configuration with id {cid}")
+                continue
+            if sim is None or channel is None:
+                continue
             c = configs[cid]
             for m in v.team_sizes or spec.campaign.team_sizes:
                 try:
                     cell = Cell(c.arena_side_m, c.diameter_m, m, v.avoidance, sim, channel, brain)
                     validate_brain_overrides(cell)
                 except (ParameterError, TypeError, ValueError) as exc:
-                    raise CampaignConfigError(f"{where} (config {cid}, {m} MAVs): {exc}") from exc
+                    problems.append(f"  {where} (config {cid}, {m} MAVs): {exc}")
+                    continue
                 runs = tuple(range(v.runs or spec.campaign.runs))
                 seeds = tuple(run_seed(spec.campaign.seed, cid, m, r) for r in runs)
                 tasks.append(CellTask(name, cid, m, cell, runs, seeds))
-    return Campaign(path, spec, tuple(tasks))
+    return tasks

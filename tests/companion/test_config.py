@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import subprocess
 import sys
@@ -10,7 +11,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, reject, settings
+from hypothesis import strategies as st
 
+from companion import configfile
 from companion.config import (
     CompanionConfig,
     ConfigError,
@@ -23,6 +27,7 @@ from companion.config import (
 )
 from companion.core.sanity import SanityLimits, message_problem
 from companion.core.types import NeighbourMessage
+from tests.config_strategies import tables
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "configs" / "companion.example.toml"
@@ -250,3 +255,94 @@ def test_bad_sanity_section_is_refused_naming_the_key(tmp_path, section, needle)
     with pytest.raises(ConfigError) as err:
         _load_toml(tmp_path, f"node_id = 1\n[sanity]\n{section}\n")
     assert needle in str(err.value), str(err.value)
+
+
+# -- the one TOML module (companion.configfile): round trip, every error, overrides ---------
+
+
+@pytest.fixture(scope="module")
+def key_files(tmp_path_factory):
+    """A swarm key and a MAVLink signing key, mode 0600, for configs that name key files."""
+    d = tmp_path_factory.mktemp("keys")
+    swarm, signing = d / "swarm.key", d / "mavlink.key"
+    for path in (swarm, signing):
+        path.write_text("ab" * 32 + "\n")
+        path.chmod(0o600)
+    return swarm, signing
+
+
+def _companion_tables(swarm_key: Path, signing_key: Path):
+    return tables(
+        CompanionConfig,
+        {
+            "autopilot.connection": st.sampled_from(
+                [
+                    "udpin:0.0.0.0:14550",
+                    "tcp:127.0.0.1:5760",
+                    "udpin://0.0.0.0:14540",
+                    "serial:/dev/ttyAMA0:921600",
+                ]
+            ),  # fmt: skip
+            "radio.spec": st.sampled_from(
+                [
+                    "zenoh:{swarm}/{node}?connect=tcp/127.0.0.1:7447",
+                    "ble:hci0",
+                    "uwb-linktrack:/dev/ttyUSB0,921600",
+                ]
+            ),  # fmt: skip
+            "key_file": st.sampled_from([None, str(swarm_key)]),
+            "autopilot.signing_key_file": st.sampled_from([None, str(signing_key)]),
+        },
+    )
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(data=st.data())
+def test_any_accepted_config_dumps_and_loads_back_equal(key_files, tmp_path_factory, data):
+    # as `load_config` returns it: relative paths taken from the file's directory (absolute)
+    raw = data.draw(_companion_tables(*key_files))
+    try:
+        cfg = parse_config(raw, base_dir=key_files[0].parent)
+    except ConfigError:
+        reject()
+    # a file without [log] keeps the default log path relative to the working directory (where
+    # the daemon writes it); the dump spells it absolute: the same place
+    cfg = cfg.model_copy(
+        update={"log": cfg.log.model_copy(update={"path": cfg.log.path.absolute()})}
+    )
+    text = to_toml(cfg)
+    assert parse_config(tomllib.loads(text)) == cfg
+    path = tmp_path_factory.mktemp("rt") / "drone.toml"
+    assert load_config(write_config(cfg, path)) == cfg
+
+
+def test_strings_with_newlines_quotes_and_controls_stay_valid_toml(tmp_path):
+    odd = 'a "quoted"\nline\\with\ttab\x01\x7f and ünïcode'
+    cfg = drone_config(1, log={"path": f"/tmp/{odd}.mcap"})
+    assert load_config(write_config(cfg, tmp_path / "d.toml")) == cfg
+    data = {"s": odd, "t": {"k.with dot": [1, 2.5, "x"], "inf": math.inf}, "rows": [{"a": 1}]}
+    assert tomllib.loads(configfile.dumps(data)) == data
+    assert tomllib.loads(configfile.dumps(data, header="two\nlines")) == data
+
+
+def test_merge_overrides_and_set_items():
+    base = {"a": 1, "s": {"x": 1, "y": {"z": 2}}}
+    merged = configfile.merge_overrides(base, {"s.y.z": 3, "s": {"x": 5}, "t.u": True})
+    assert merged == {"a": 1, "s": {"x": 5, "y": {"z": 3}}, "t": {"u": True}}
+    assert base == {"a": 1, "s": {"x": 1, "y": {"z": 2}}}  # not modified
+    assert configfile.parse_set(["a.b=0.2", "c=word", 'd="q"', "e=[1, 2]"]) == {
+        "a.b": 0.2, "c": "word", "d": "q", "e": [1, 2],
+    }  # fmt: skip
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        configfile.parse_set(["novalue"])
+
+
+def test_every_problem_is_reported_with_file_and_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("node_id = 0\n[rates]\nradio_hz = 0.0\n[ekf]\nhypotheses = 99\nnope = 1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(bad)
+    msg = str(err.value)
+    assert msg.startswith(f"{bad}: 4 problem(s) in the configuration:")
+    for field in ("node_id:", "rates.radio_hz:", "ekf.hypotheses:", "ekf.nope: unknown key"):
+        assert f"\n  {field}" in msg, (field, msg)
