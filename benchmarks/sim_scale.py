@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.flightlog import read_flightlog
-from sitl_harness.fullstack.swarm import Scenario, run_sim
+from sitl_harness.fullstack.run import run_sim
+from sitl_harness.fullstack.scenario import Scenario
 
 LATE_PERIODS = 2.0  #: a setpoint gap longer than this many control periods is late
 _STATS = re.compile(r"transmissions=(\d+), delivered=(\d+)")

@@ -16,9 +16,13 @@ import argparse
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
+
+from companion.configfile import merge_overrides, parse_set
+from sitl_harness.errors import HarnessError, ScenarioError
+from sitl_harness.fullstack.run import SimResult, run_sim
+from sitl_harness.fullstack.scenario import Scenario, load_scenario, parse_scenario
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_SCENARIO, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -57,7 +61,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-avoidance",
         action="store_true",
-        help="drones reject each other's messages (a key each): no cones, wall rule only",
+        help="neighbours are estimated but never avoided (task.avoidance = false): wall rule only",
     )
     parser.add_argument("--sitl-binary", type=Path, help="ArduPilot arducopter SITL binary")
     parser.add_argument("--defaults", type=Path, help="ArduPilot parameter defaults file")
@@ -72,24 +76,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _parse_set(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"--set {item!r}: use KEY=VALUE, e.g. --set channel.loss_prob=0.2")
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text  # a bare word: take it as a string
-        out[key.strip()] = value
-    return out
-
-
-def scenario_from_args(args: argparse.Namespace) -> Any:
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
     """The resolved Scenario: defaults < scenario file < options < --set (ScenarioError)."""
-    from sitl_harness.fullstack.swarm import ScenarioError, load_scenario, parse_scenario
-
     overrides: dict[str, Any] = {}
     for option, key in _OPTION_KEYS.items():
         value = getattr(args, option, None)
@@ -100,13 +88,11 @@ def scenario_from_args(args: argparse.Namespace) -> Any:
     if args.no_avoidance:
         overrides["avoidance"] = False
     try:
-        overrides.update(_parse_set(args.set))
+        overrides.update(parse_set(args.set))
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     if args.scenario is not None:
         return load_scenario(args.scenario, overrides)
-    from sitl_harness.fullstack.swarm import merge_overrides
-
     return parse_scenario(merge_overrides({}, overrides), source="command line")
 
 
@@ -114,7 +100,7 @@ def _finite(value: Any) -> float | None:
     return float(value) if isinstance(value, int | float) and math.isfinite(value) else None
 
 
-def summary_lines(result: Any) -> list[str]:
+def summary_lines(result: SimResult) -> list[str]:
     """What the run produced, for the terminal: files, then the headline numbers."""
     m = result.metrics
     lines = [f"outputs in {result.out_dir}/:"]
@@ -145,9 +131,6 @@ def summary_lines(result: Any) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Resolve the scenario, run it, print where the outputs are; the last line is the report."""
-    from sitl_harness.errors import HarnessError
-    from sitl_harness.fullstack.swarm import ScenarioError, run_sim
-
     try:
         scenario = scenario_from_args(args)
     except ScenarioError as exc:

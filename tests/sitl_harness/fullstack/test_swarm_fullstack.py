@@ -23,8 +23,10 @@ import numpy as np
 import pytest
 
 from companion.flightlog import read_flightlog
+from sitl_harness.fullstack.outputs import load_run_arrays
 from sitl_harness.fullstack.processes import pid_alive
-from sitl_harness.fullstack.swarm import Scenario, SwarmRun, load_run_arrays, load_scenario, run_sim
+from sitl_harness.fullstack.run import SwarmRun, run_sim
+from sitl_harness.fullstack.scenario import Scenario, load_scenario
 from sitl_harness.fullstack.truthlog import read_truth
 from sitl_harness.metrics import estimate_errors
 

@@ -25,7 +25,8 @@ from sitl_harness.fullstack.launchers import (
     ne_to_lat_lon,
 )
 from sitl_harness.fullstack.processes import ChildSpec, Supervisor
-from sitl_harness.fullstack.swarm import Scenario, free_ports, run_sim
+from sitl_harness.fullstack.run import free_ports, run_sim
+from sitl_harness.fullstack.scenario import Scenario
 from sitl_harness.truth import TruthPose, truth_key
 
 

@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import sys
 import tomllib
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, reject, settings
+from hypothesis import strategies as st
 
 from sitl_harness.errors import ParameterError
 from sitl_harness.fullstack.cli import configure, scenario_from_args
@@ -19,15 +22,16 @@ from sitl_harness.fullstack.launchers import (
     ne_to_lat_lon,
     start_positions,
 )
-from sitl_harness.fullstack.swarm import (
+from sitl_harness.fullstack.run import SwarmRun
+from sitl_harness.fullstack.scenario import (
     Scenario,
     ScenarioError,
-    SwarmRun,
     derive_seeds,
     load_scenario,
     parse_scenario,
     scenario_to_toml,
 )
+from tests.config_strategies import tables
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "configs" / "scenarios"
 
@@ -191,3 +195,40 @@ def test_cli_refuses_a_bad_scenario_before_starting(tmp_path, capsys):
     assert run(_args("--set", "daemon.task.nominal_speed_mps=9.0", "--out", str(out))) == 2
     assert "exceeds safety.max_speed_mps" in capsys.readouterr().err
     assert not out.exists()  # nothing was started or written
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(data=st.data())
+def test_any_accepted_scenario_dumps_and_loads_back_equal(tmp_path_factory, data):
+    executable = st.sampled_from([None, sys.executable])
+    raw = data.draw(
+        tables(
+            Scenario,
+            {
+                "ardupilot.binary": executable,
+                "px4.binary": executable,
+                "ardupilot.defaults": st.sampled_from([None, str(SCENARIOS / "default.toml")]),
+            },
+        )
+    )
+    try:
+        scenario = parse_scenario(raw)
+    except ScenarioError:
+        reject()
+    text = scenario_to_toml(scenario)
+    assert text.startswith("# resolved scenario")
+    assert parse_scenario(tomllib.loads(text)) == scenario
+    path = tmp_path_factory.mktemp("rt") / "scenario.toml"
+    path.write_text(text, encoding="utf-8")
+    assert load_scenario(path) == scenario
+
+
+def test_every_problem_is_named_with_the_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('drones = 0\nradio = "sonar"\n[vehicle]\nrate_hz = 1.0\n[daemon]\nx = 1\n')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    text = str(info.value)
+    assert text.startswith(f"{path}: 3 problem(s) in the scenario:"), text
+    for field in ("drones:", "radio:", "vehicle.rate_hz:"):
+        assert f"\n  {field}" in text, (field, text)

@@ -1,0 +1,519 @@
+"""Full-stack swarm runs: the processes one run starts, in order, and how it ends.
+
+One run (`run_sim`): a zenoh router in this process (which also records ground truth), the air
+node, one autopilot per drone (see `sitl_harness.fullstack.launchers`) and one companion daemon
+per drone (`swarmlink fly` with a generated config), each in its own supervised process. Every
+drone takes off to `takeoff_height_m` in guided/offboard mode from a corner and flies the room
+task of the paper's sec. 5.1; ground truth is watched for collisions and arena exits. At the
+duration (or a collision with `stop_on_collision`, a child crash, or Ctrl-C/SIGTERM) everything
+is stopped in order (daemons, then autopilots, then the air node) and DIR receives:
+
+    scenario.toml     the resolved scenario (every option; it reruns the same run)
+    seeds.json        the seed of every random part, derived from the scenario's one seed
+    configs/droneN.toml   each daemon's generated configuration
+    keys/             the swarm key the daemons authenticate with and, with the built-in
+                      vehicle, each drone's MAVLink signing key mavlinkN.key (mode 0600)
+    droneN.mcap       each daemon's flight log (estimates, commands, rules, events)
+    truth.mcap        every truth pose the vehicles published
+    metrics.json      `sitl_harness.metrics.run_metrics` of the run (+ run facts)
+    report.png        trajectories, range/bearing error per pair, rule timeline
+    logs/NAME.log     every child's output
+
+Times in metrics.json are seconds since the last drone reached its take-off height (`t0`).
+The scenario is `sitl_harness.fullstack.scenario`'s; metrics.json, report.png and the run's data
+on one grid are `sitl_harness.fullstack.outputs`'s.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import socket
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import zenoh
+
+from companion.config import CompanionConfig, drone_config, write_config
+from companion.configfile import merge_overrides
+from companion.errors import ConfigError
+from sitl_harness.air import READY_LINE, AirConfig, air_argv
+from sitl_harness.channel import ChannelParams
+from sitl_harness.errors import HarnessError, ScenarioError, SimError
+from sitl_harness.fullstack import launchers
+from sitl_harness.fullstack.launchers import DroneSlot, Launcher, start_positions
+from sitl_harness.fullstack.live import DaemonStatus, LiveView, drone_views
+from sitl_harness.fullstack.outputs import write_outputs
+from sitl_harness.fullstack.processes import (
+    ChildCrashed,
+    ChildExit,
+    ChildNotReady,
+    ChildSpec,
+    Supervisor,
+    sigterm_as_interrupt,
+)
+from sitl_harness.fullstack.scenario import Scenario, derive_seeds, scenario_to_toml
+from sitl_harness.fullstack.truthlog import TruthRecorder
+from sitl_harness.metrics import SquareArena
+from sitl_harness.truth import TruthPose
+
+__all__ = ["PREVIOUS_OUTPUTS", "SimResult", "SwarmRun", "free_ports", "run_sim"]
+
+log = logging.getLogger(__name__)
+
+
+def free_ports(n: int) -> list[int]:
+    """`n` distinct free TCP ports on 127.0.0.1 (all bound at once, then released)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass
+class SimResult:
+    """What a run produced and how it ended."""
+
+    out_dir: Path
+    exit_code: int
+    metrics: dict[str, Any] = field(default_factory=dict)
+    files: dict[str, Path] = field(default_factory=dict)
+    ended_by: str = "duration"  #: duration | collision | interrupted | crash | error
+    error: str | None = None
+
+
+#: a drone counts as airborne at this share of the take-off height
+AIRBORNE_SHARE = 0.8
+#: what a run writes into DIR (removed when a new run reuses the directory)
+PREVIOUS_OUTPUTS = (
+    "scenario.toml", "seeds.json", "metrics.json", "report.png", "truth.mcap", "drone*.mcap",
+    "configs", "logs", "keys", "ardupilot", "px4",
+)  # fmt: skip
+#: with stop_on_collision, truth is still recorded this long after the contact was seen
+COLLISION_TAIL_S = 0.5
+#: how often the live view reads the daemons' growing flight logs
+STATUS_POLL_S = 0.5
+
+
+def run_sim(scenario: Scenario, out_dir: Path, stream: TextIO | None = None) -> SimResult:
+    """Run one full-stack simulation; always stops every child and writes what was recorded."""
+    return SwarmRun(scenario, Path(out_dir), stream if stream is not None else sys.stdout).run()
+
+
+class SwarmRun:
+    """One run: start in order, watch, stop in reverse order, write the outputs."""
+
+    def __init__(self, scenario: Scenario, out_dir: Path, stream: TextIO):
+        self.sc = scenario
+        self.out_dir = out_dir
+        self.stream = stream
+        homes = start_positions(
+            scenario.drones, scenario.arena_m, scenario.start_inset_m, scenario.diameter_m
+        )
+        yaw = math.radians(scenario.yaw_deg)
+        self.slots = [DroneSlot(i, i + 1, home, yaw) for i, home in enumerate(homes)]
+        self.nodes = [slot.name for slot in self.slots]
+        self.seeds = derive_seeds(scenario.seed, scenario.drones)
+        self.live = LiveView(stream, scenario.live)
+        self.files: dict[str, Path] = {}
+        self.collisions_seen = 0
+        self.left_arena: set[str] = set()
+        self.timing_s: dict[str, float | None] = {}
+        self.supervisor: Supervisor | None = None  #: while the run is on (tests peek at PIDs)
+        self.status: DaemonStatus | None = None  #: once the daemons run
+        self._status_polled_s = -math.inf
+        # a bad [daemon] table must fail here, before any process starts
+        check = _PlaceholderLauncher(launchers.LaunchContext(scenario.swarm, "", out_dir))
+        self.daemon_config(self.slots[0], check, "tcp/127.0.0.1:7447", False)
+
+    # -- the run ---------------------------------------------------------------------------
+
+    def prepare_out_dir(self) -> None:
+        """Create DIR; a previous run's outputs there are removed, anything else is refused."""
+        out = self.out_dir
+        if out.exists() and any(out.iterdir()):
+            if not (out / "scenario.toml").exists():
+                raise ScenarioError(
+                    f"output directory {out} is not empty and holds no earlier `swarmlink sim` "
+                    "run: choose another --out"
+                )
+            for pattern in PREVIOUS_OUTPUTS:
+                for path in out.glob(pattern):
+                    if path.is_dir():
+                        shutil.rmtree(path)
+                    else:
+                        path.unlink()
+            self.live.message(f"replacing the earlier run in {out}")
+        out.mkdir(parents=True, exist_ok=True)
+
+    def run(self) -> SimResult:
+        self.prepare_out_dir()
+        self._write_inputs()
+        sc = self.sc
+        self.live.message(
+            f"swarmlink sim: {sc.drones} {sc.autopilot} drone(s), {sc.arena_m:g} m arena, "
+            f"{sc.duration_s:g} s of flight, {sc.radio} radio, seed {sc.seed}, "
+            f"avoidance {'on' if sc.avoidance else 'OFF'} -> {self.out_dir}"
+        )
+        result = SimResult(self.out_dir, exit_code=0)
+        sup = self.supervisor = Supervisor(self.out_dir / "logs")
+        router = recorder = None
+        t0: float | None = None
+        t_start = time.monotonic()
+        cpu_start = time.process_time()
+        exits: list[ChildExit] = []
+        with sigterm_as_interrupt():
+            try:
+                router, endpoint = self._open_router()
+                recorder = TruthRecorder(self.out_dir / "truth.mcap")
+                recorder.attach(router, self.sc.swarm)
+                self.files["truth"] = recorder.path
+                launcher = self._launcher(endpoint)
+                self._start_air(sup, endpoint)
+                self._start_autopilots(sup, launcher, recorder)
+                self._start_daemons(sup, launcher, endpoint)
+                t0 = self._wait_airborne(sup, recorder, launcher.takeoff_timeout_s, t_start)
+                result.ended_by = self._fly(sup, recorder, t0)
+            except KeyboardInterrupt:
+                result.ended_by, result.exit_code = "interrupted", 130
+                self.live.message("interrupted: stopping every process, keeping what was recorded")
+            except ChildCrashed as exc:
+                result.ended_by, result.exit_code, result.error = "crash", 1, str(exc)
+                self.live.message(f"a process crashed: {exc}")
+            except (ChildNotReady, HarnessError) as exc:
+                result.ended_by, result.exit_code, result.error = "error", 1, str(exc)
+                self.live.message(f"the run could not go on: {exc}")
+            except Exception as exc:  # a bug: still stop everything and keep what was recorded
+                log.exception("swarmlink sim failed")
+                result.ended_by, result.exit_code, result.error = "error", 1, repr(exc)
+                self.live.message(f"the run failed unexpectedly: {exc!r}")
+            finally:
+                t_end = time.monotonic()
+                try:
+                    exits = sup.stop()
+                except KeyboardInterrupt:
+                    exits = sup.exits  # a second Ctrl-C: the children were killed
+                    result.ended_by, result.exit_code = "interrupted", 130
+                if recorder is not None:
+                    recorder.close()
+                if router is not None:
+                    router.close()
+        t_stopped = time.monotonic()
+        self.timing_s = {
+            "start_to_airborne": None if t0 is None else t0 - t_start,
+            "flight": t_end - (t0 if t0 is not None else t_end),
+            "shutdown": t_stopped - t_end,
+            "harness_cpu_s": time.process_time() - cpu_start,  # this process: router, recorder
+        }
+        self.live.message(f"stopped every process in {t_stopped - t_end:.1f} s; writing outputs")
+        try:
+            result.metrics, files = write_outputs(
+                sc, self.out_dir, self.slots, result.ended_by, result.error, t0, t_end, exits,
+                self.timing_s,
+            )  # fmt: skip
+            self.files.update(files)
+        except Exception as exc:  # never lose the run's files to a bug in the summary
+            log.exception("writing the run's outputs failed")
+            result.exit_code = result.exit_code or 1
+            result.error = result.error or f"writing the outputs failed: {exc!r}"
+            self.live.message(f"writing the outputs failed: {exc!r} (the logs and MCAPs stay)")
+        result.files = dict(self.files)
+        return result
+
+    def _write_inputs(self) -> None:
+        path = self.out_dir / "scenario.toml"
+        path.write_text(scenario_to_toml(self.sc), encoding="utf-8")
+        seeds = self.out_dir / "seeds.json"
+        seeds.write_text(json.dumps(self.seeds, indent=2) + "\n", encoding="utf-8")
+        self.files.update(scenario=path, seeds=seeds)
+        self._write_keys()
+
+    def _open_router(self) -> tuple[zenoh.Session, str]:
+        """A zenoh router in this process on a free loopback port (no zenohd needed)."""
+        last: Exception | None = None
+        for _ in range(5):  # a free port can be taken by someone else before we bind it
+            endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"router"')
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+            try:
+                return zenoh.open(conf), endpoint
+            except zenoh.ZError as exc:
+                last = exc
+        raise SimError(f"cannot open the zenoh router on a loopback port: {last}")
+
+    def _launcher(self, endpoint: str) -> Launcher:
+        ctx = launchers.LaunchContext(self.sc.swarm, endpoint, self.out_dir)
+        if self.sc.autopilot == "ardupilot":
+            ap = self.sc.ardupilot
+            if ap.defaults is None:
+                self.live.message(
+                    "warning: no --defaults parameter file for ArduPilot SITL; stock SITL is "
+                    "normally started with Tools/autotest/default_params/copter.parm"
+                )
+            return launchers.ArduPilotLauncher(ctx, ap.binary, ap.defaults, ap.model, ap.speedup)
+        if self.sc.autopilot == "px4":
+            return launchers.Px4Launcher(ctx, self.sc.px4.binary)
+        v = self.sc.vehicle
+        extra = ["--rate-hz", f"{v.rate_hz:g}", "--truth-rate-hz", f"{v.truth_rate_hz:g}"]
+        if v.noise:
+            extra += ["--noise", v.noise]
+        return launchers.BuiltinLauncher(
+            ctx, free_ports(self.sc.drones), v.flavour, self.seeds["vehicles"], extra,
+            signing_key=self.signing_key_path,
+        )  # fmt: skip
+
+    def _start_air(self, sup: Supervisor, endpoint: str) -> None:
+        c = self.sc.channel
+        channel = ChannelParams(
+            pn_dbm=c.pn_dbm, gamma=c.gamma, rssi_noise_db=c.rssi_noise_db, lobes=c.lobes,
+            lobe_weights=c.lobe_weights, loss_prob=c.loss_prob, delay_s=c.delay_s,
+            delay_jitter_s=c.delay_jitter_s, max_range_m=c.max_range_m,
+            uwb_noise_m=c.uwb_noise_m, measure=self.sc.radio,
+        )  # fmt: skip
+        config = AirConfig(
+            self.sc.swarm, listen=(), connect=(endpoint,), seed=self.seeds["air"], channel=channel
+        )
+        air = sup.start(ChildSpec("air", air_argv(config), stage=0, dump_stacks_on_hang=True))
+        self.live.message(f"started the air node (pid {air.pid}), router {endpoint}")
+        sup.wait_for_log(air, READY_LINE, self.sc.boot_timeout_s)
+
+    def _start_autopilots(
+        self, sup: Supervisor, launcher: Launcher, recorder: TruthRecorder
+    ) -> None:
+        for slot in self.slots:
+            for spec in launcher.autopilot_children(slot):
+                sup.start(spec)
+        if not launcher.truth_before_daemons:
+            self.live.message(f"started {self.sc.drones} {launcher.name} autopilot(s)")
+            return
+        self.live.message(
+            f"started {self.sc.drones} {launcher.name} autopilot(s); waiting for their truth poses"
+        )
+        try:
+            sup.wait_until(
+                lambda: set(self.nodes) <= set(recorder.latest()),
+                self.sc.boot_timeout_s + launcher.takeoff_timeout_s,
+                "every vehicle to publish its truth pose",
+            )
+        except ChildNotReady as exc:
+            missing = [n for n in self.nodes if n not in recorder.latest()]
+            raise ChildNotReady(
+                f"{exc}: no truth from drone(s) {', '.join(missing)} (see logs/vehicleN.log)"
+            ) from None
+
+    def key_path(self, slot: DroneSlot) -> Path:
+        """The swarm key file drone `slot` uses (one file shared by the swarm)."""
+        return self.out_dir / "keys" / "swarm.key"
+
+    def signing_key_path(self, slot: DroneSlot) -> Path | None:
+        """Drone `slot`'s MAVLink signing key file (shared with its vehicle), None: unsigned."""
+        if not self.sc.signs_mavlink:
+            return None
+        return self.out_dir / "keys" / f"mavlink{slot.node_id}.key"
+
+    def _write_keys(self) -> None:
+        """Swarm and signing keys derived from the seed, mode 0600 (looser ones are refused)."""
+        for slot in self.slots:
+            for path in (self.key_path(slot), self.signing_key_path(slot)):
+                if path is None or path.exists():
+                    continue
+                path.parent.mkdir(mode=0o700, exist_ok=True)
+                material = f"swarmlink-sim/{self.sc.seed}/{path.name}".encode()
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+                with os.fdopen(fd, "w") as fh:
+                    fh.write(hashlib.sha256(material).hexdigest() + "\n")
+
+    def daemon_config(
+        self, slot: DroneSlot, launcher: Launcher, endpoint: str, with_key: bool = True
+    ) -> CompanionConfig:
+        """Drone `slot`'s daemon configuration: exactly what `swarmlink fly` would load.
+
+        Messages are authenticated with a swarm key (as a deployment would) and, with the
+        built-in vehicle, the MAVLink link is signed (`with_key=False`: neither); with avoidance
+        off, `task.avoidance = false`: each drone still hears and estimates the others, but
+        their cones never steer it, so only the wall rule acts.
+        """
+        sc = self.sc
+        overrides: dict[str, Any] = {
+            "swarm": sc.swarm,
+            "autopilot": {
+                "connection": launcher.daemon_connection(slot),
+                "backend": launcher.backend,
+                "connect_timeout_s": sc.boot_timeout_s,
+            },
+            "radio": {"spec": f"zenoh:{sc.swarm}/{slot.node_id}?connect={endpoint}"},
+            "rates": {"radio_hz": sc.radio_hz, "control_hz": sc.control_hz},
+            "flight": {
+                "arm_and_takeoff": True,
+                "takeoff_height_m": sc.takeoff_height_m,
+                "takeoff_timeout_s": launcher.takeoff_timeout_s,
+            },
+            "cones": {"drone_radius_m": sc.diameter_m / 2},
+            "task": {
+                "nominal_speed_mps": sc.nominal_speed_mps,
+                "safe_distance_m": sc.safe_distance_m,
+                "avoidance": sc.avoidance,
+            },
+            "arena": {
+                "north_min_m": 0.0,
+                "north_max_m": sc.arena_m,
+                "east_min_m": 0.0,
+                "east_max_m": sc.arena_m,
+                **launcher.arena_origin(slot),
+            },
+            "safety": {"shutdown_action": "land"},
+            "log": {
+                "path": str((self.out_dir / f"drone{slot.node_id}.mcap").absolute()),
+                "flush_interval_s": 0.5,  # the live view reads the logs as they grow
+            },
+        }
+        signing_key = self.signing_key_path(slot)
+        if with_key:
+            overrides["key_file"] = str(self.key_path(slot).absolute())
+            if signing_key is not None:
+                overrides["autopilot"]["signing_key_file"] = str(signing_key.absolute())
+                overrides["autopilot"]["require_signing"] = True
+        try:
+            return drone_config(slot.node_id, **merge_overrides(overrides, sc.daemon))
+        except ConfigError as exc:
+            raise ScenarioError(
+                f"the daemon configuration this scenario makes is invalid "
+                f"(check the [daemon] table): {exc}"
+            ) from None
+
+    def _start_daemons(self, sup: Supervisor, launcher: Launcher, endpoint: str) -> None:
+        conf_dir = self.out_dir / "configs"
+        conf_dir.mkdir(exist_ok=True)
+        for slot in self.slots:
+            cfg = self.daemon_config(slot, launcher, endpoint)
+            path = write_config(cfg, conf_dir / f"drone{slot.node_id}.toml")
+            self.files[f"config{slot.node_id}"] = path
+            self.files[f"flightlog{slot.node_id}"] = self.out_dir / f"drone{slot.node_id}.mcap"
+            argv = [sys.executable, "-m", "swarmlink", "fly", "--config", str(path)]
+            sup.start(
+                ChildSpec(
+                    f"daemon{slot.node_id}",
+                    argv,
+                    stage=2,
+                    stop_timeout_s=15.0,
+                    dump_stacks_on_hang=True,
+                )
+            )
+        self.status = DaemonStatus(
+            {s.name: self.out_dir / f"drone{s.node_id}.mcap" for s in self.slots}
+        )
+        self.live.message(f"started {self.sc.drones} companion daemon(s); taking off")
+
+    def _wait_airborne(
+        self, sup: Supervisor, recorder: TruthRecorder, timeout_s: float, t_start: float
+    ) -> float:
+        height = AIRBORNE_SHARE * self.sc.takeoff_height_m
+
+        def airborne() -> bool:
+            latest = recorder.latest()
+            self._show(latest, time.monotonic() - t_start, "taking off")
+            return all(
+                n in latest and latest[n].armed and latest[n].height_m >= height for n in self.nodes
+            )
+
+        try:
+            sup.wait_until(
+                airborne, timeout_s + self.sc.boot_timeout_s, "every drone to take off", poll_s=0.1
+            )
+        except ChildNotReady as exc:
+            latest = recorder.latest()
+
+            def describe(n: str) -> str:
+                if n not in latest:
+                    return f"{n}: no truth"
+                armed = "armed" if latest[n].armed else "disarmed"
+                return f"{n}: {armed} at {latest[n].height_m:.2f} m"
+
+            state = ", ".join(describe(n) for n in self.nodes)
+            raise ChildNotReady(f"{exc} ({state}; see logs/daemonN.log)") from None
+        self.live.message(
+            f"all {self.sc.drones} drones airborne; flying the room task for "
+            f"{self.sc.duration_s:g} s"
+        )
+        return time.monotonic()
+
+    def _fly(self, sup: Supervisor, recorder: TruthRecorder, t0: float) -> str:
+        arena = SquareArena(self.sc.arena_m)
+        contacts: set[tuple[str, str]] = set()
+        stop_at: float | None = None  # with stop_on_collision: a moment after the first contact
+        while True:
+            now = time.monotonic()
+            if stop_at is not None and now >= stop_at:
+                return "collision"
+            if now - t0 >= self.sc.duration_s:
+                return "duration"
+            sup.check()
+            latest = recorder.latest()
+            for a_i, a in enumerate(self.nodes):
+                if a not in latest:
+                    continue
+                pa = latest[a]
+                if (
+                    arena.border_distance_m((pa.north_m, pa.east_m)) < 0
+                    and a not in self.left_arena
+                ):
+                    self.left_arena.add(a)
+                    self.live.message(f"t={now - t0:6.1f} s: drone {a} left the arena")
+                for b in self.nodes[a_i + 1 :]:
+                    if b not in latest:
+                        continue
+                    pb = latest[b]
+                    dist = math.hypot(pa.north_m - pb.north_m, pa.east_m - pb.east_m)
+                    if dist < self.sc.diameter_m and (a, b) not in contacts:
+                        contacts.add((a, b))
+                        self.collisions_seen += 1
+                        self.live.message(
+                            f"t={now - t0:6.1f} s: COLLISION of drones {a} and {b} at "
+                            f"north {0.5 * (pa.north_m + pb.north_m):.2f} m, "
+                            f"east {0.5 * (pa.east_m + pb.east_m):.2f} m"
+                        )
+                        if self.sc.stop_on_collision and stop_at is None:
+                            stop_at = now + COLLISION_TAIL_S  # record the contact itself
+                    elif dist > 1.05 * self.sc.diameter_m:
+                        contacts.discard((a, b))
+            self._show(latest, now - t0)
+            time.sleep(0.1)
+
+    def _show(self, latest: Mapping[str, TruthPose], t_s: float, phase: str = "flying") -> None:
+        status = None
+        if self.status is not None:
+            now = time.monotonic()
+            if now - self._status_polled_s >= STATUS_POLL_S:
+                self._status_polled_s = now
+                self.status.poll()
+            status = self.status.status
+        views = drone_views(self.nodes, latest, status)
+        self.live.update(t_s, self.sc.duration_s, views, self.collisions_seen, phase)
+
+
+class _PlaceholderLauncher(Launcher):
+    """Stands in for a launcher to validate the daemon configs before anything starts."""
+
+    name, backend, takeoff_timeout_s = "check", "pymavlink", 30.0
+
+    def daemon_connection(self, slot: DroneSlot) -> str:
+        return "tcp:127.0.0.1:5760"
+
+    def arena_origin(self, slot: DroneSlot) -> dict[str, float]:
+        return {}
