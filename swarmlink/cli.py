@@ -29,7 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "sitl_harness.fullstack.cli",
         "full-stack SITL swarm: autopilots, daemons, radio; a report",
     ),
-    "radio": ("radio_drivers.cli", "radio tools: listen to any radio (spec string)"),
+    "radio": (
+        "companion.bringup.cli",
+        "radio bring-up: listen, scan, record, calibrate (any radio spec)",
+    ),
     "check-config": ("companion.cli", "validate a companion daemon configuration (TOML)"),
     "fly": ("companion.cli", "run the companion daemon on a drone (--config FILE)"),
 }

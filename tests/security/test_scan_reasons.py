@@ -6,8 +6,8 @@ import argparse
 import secrets
 
 from companion import protocol
+from companion.bringup import scan
 from companion.core.types import NeighbourMessage
-from radio_drivers import scan
 from radio_drivers.base import Frame
 
 

@@ -22,3 +22,11 @@ def test_round_trip():
 def test_garbage_refused(payload):
     with pytest.raises(ValueError):
         TruthPose.decode(payload)
+
+
+def test_the_simulator_and_the_recorder_share_one_type():
+    import companion.truth
+    from companion.bringup import record
+
+    assert TruthPose is companion.truth.TruthPose
+    assert record.TruthPose is TruthPose

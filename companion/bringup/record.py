@@ -3,8 +3,8 @@
 Where the distance comes from:
 
 - `--truth zenoh:<swarm>[?connect=tcp/HOST:PORT]` with `--node <own swarm id>`: true poses on the
-  zenoh keys `swarmlink/<swarm>/truth/<node>` (JSON with node, t_s, north_m, east_m, height_m,
-  yaw_rad: what the simulator's vehicles publish, or a motion-capture bridge in a lab). Each
+  zenoh keys `swarmlink/<swarm>/truth/<node>` (`companion.truth.TruthPose`: what the simulator's
+  vehicles publish, or a motion-capture bridge in a lab). Each
   received message is matched to its sender's pose by the swarm id it carries, and distance and
   bearing (transmitter in the receiver's body frame, x forward, y right) are computed from the
   newest poses of both (older than `--max-truth-age-s` is skipped, and counted).
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import csv
-import json
 import math
 import sys
 import threading
@@ -30,7 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from radio_drivers.errors import RadioError, RadioSpecError
+from companion import protocol
+from companion.bringup.args import Key, add_key_arguments, exit_code, key_from_args
+from companion.errors import CompanionError
+from companion.truth import TruthPose, truth_key
+from radio_drivers import open_radio
+from radio_drivers.errors import RadioSpecError
 
 COLUMNS = (
     "t_s",
@@ -43,18 +47,7 @@ COLUMNS = (
 )
 
 
-@dataclass(frozen=True, slots=True)
-class Pose:
-    """A true pose in the shared local frame (north, east, height up, yaw clockwise from north)."""
-
-    north_m: float
-    east_m: float
-    height_m: float
-    yaw_rad: float
-    rx_time_s: float = 0.0  #: when this process received it (for staleness)
-
-
-def distance_and_bearing(rx: Pose, tx: Pose) -> tuple[float, float]:
+def distance_and_bearing(rx: TruthPose, tx: TruthPose) -> tuple[float, float]:
     """3-D distance and body-frame bearing atan2(y, x) of transmitter `tx` seen from `rx`."""
     dn, de, dz = tx.north_m - rx.north_m, tx.east_m - rx.east_m, tx.height_m - rx.height_m
     c, s = math.cos(rx.yaw_rad), math.sin(rx.yaw_rad)
@@ -76,7 +69,7 @@ class ZenohTruth:
         self.swarm = swarm
         self.connect = [e for v in params.get("connect", []) for e in v.split(",") if e]
         self._clock = clock
-        self._poses: dict[str, Pose] = {}
+        self._poses: dict[str, tuple[TruthPose, float]] = {}  #: node -> (pose, received at)
         self._lock = threading.Lock()
         self._session: Any = None
         self.bad_messages = 0
@@ -87,30 +80,19 @@ class ZenohTruth:
         from radio_drivers.zenoh import session_config
 
         self._session = zenoh.open(session_config("peer", connect=self.connect))
-        self._sub = self._session.declare_subscriber(
-            f"swarmlink/{self.swarm}/truth/*", self._on_sample
-        )
+        self._sub = self._session.declare_subscriber(truth_key(self.swarm), self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
         try:
-            obj = json.loads(bytes(sample.payload.to_bytes()))
-            node = str(obj["node"])
-            pose = Pose(
-                float(obj["north_m"]),
-                float(obj["east_m"]),
-                float(obj["height_m"]),
-                float(obj["yaw_rad"]),
-                self._clock(),
-            )
-            if not all(math.isfinite(v) for v in (pose.north_m, pose.east_m, pose.height_m)):
-                raise ValueError("non-finite pose")
-        except (KeyError, TypeError, ValueError):
+            pose = TruthPose.decode(bytes(sample.payload.to_bytes()))
+        except ValueError:
             self.bad_messages += 1
             return
         with self._lock:
-            self._poses[node] = pose
+            self._poses[str(pose.node)] = (pose, self._clock())
 
-    def latest(self, node: str) -> Pose | None:
+    def latest(self, node: str) -> tuple[TruthPose, float] | None:
+        """The newest pose of `node` and when this process received it (for staleness)."""
         with self._lock:
             return self._poses.get(node)
 
@@ -148,7 +130,7 @@ async def record(
     spec: str,
     out: Path,
     *,
-    key: bytes | None = None,
+    key: Key = None,
     truth: ZenohTruth | None = None,
     node: str | None = None,
     distance_m: float | None = None,
@@ -159,10 +141,6 @@ async def record(
     progress: TextIO | None = None,
 ) -> RecordStats:
     """Record frames from `spec` into the CSV `out` until `duration_s` or `count` rows."""
-    from companion import protocol
-    from companion.errors import CompanionError
-    from radio_drivers import open_radio
-
     if (truth is None) == (distance_m is None):
         raise ValueError("give either a truth source (with the own node) or a fixed distance")
     if truth is not None and not node:
@@ -200,11 +178,11 @@ async def record(
                     if own is None or other is None:
                         stats.no_truth += 1
                         continue
-                    age = frame.rx_time_s - min(own.rx_time_s, other.rx_time_s)
+                    age = frame.rx_time_s - min(own[1], other[1])
                     if age > max_truth_age_s:
                         stats.stale_truth += 1
                         continue
-                    dist, bearing = distance_and_bearing(own, other)
+                    dist, bearing = distance_and_bearing(own[0], other[0])
                 writer.writerow(
                     (
                         f"{frame.rx_time_s - t0:.4f}",
@@ -242,47 +220,41 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--distance-m", type=float, help="fixed, measured distance instead")
     parser.add_argument("--bearing-deg", type=float, help="with --distance-m: relative bearing")
     parser.add_argument("--max-truth-age-s", type=float, default=0.5)
-    parser.add_argument("--key", help="swarm key as hex (keyed swarms)")
+    add_key_arguments(parser)
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after T s (0: never)")
     parser.add_argument("--count", type=int, default=0, help="stop after N rows (0: never)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Record until stopped; 2 on bad arguments, 1 when the radio or truth source fails."""
-    try:
-        key = bytes.fromhex(args.key) if args.key else None
-    except ValueError:
-        print(f"swarmlink radio record: --key {args.key!r} is not hex", file=sys.stderr)
-        return 2
-    truth = None
-    try:
-        if args.truth:
-            truth = ZenohTruth(args.truth, clock=time.monotonic)
-            truth.open()
-        bearing = math.radians(args.bearing_deg) if args.bearing_deg is not None else None
-        stats = asyncio.run(
-            record(
-                args.spec,
-                args.out,
-                key=key,
-                truth=truth,
-                node=args.node,
-                distance_m=args.distance_m,
-                bearing_rad=bearing,
-                max_truth_age_s=args.max_truth_age_s,
-                duration_s=args.duration_s,
-                count=args.count,
-                progress=sys.stderr,
+
+    def work() -> int:
+        key = key_from_args(args)
+        truth = None
+        try:
+            if args.truth:
+                truth = ZenohTruth(args.truth, clock=time.monotonic)
+                truth.open()
+            bearing = math.radians(args.bearing_deg) if args.bearing_deg is not None else None
+            stats = asyncio.run(
+                record(
+                    args.spec,
+                    args.out,
+                    key=key,
+                    truth=truth,
+                    node=args.node,
+                    distance_m=args.distance_m,
+                    bearing_rad=bearing,
+                    max_truth_age_s=args.max_truth_age_s,
+                    duration_s=args.duration_s,
+                    count=args.count,
+                    progress=sys.stderr,
+                )
             )
-        )
-    except ValueError as exc:
-        print(f"swarmlink radio record: {exc}", file=sys.stderr)
-        return 2
-    except RadioError as exc:
-        print(f"swarmlink radio record: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        if truth is not None:
-            truth.close()
-    print(f"recorded {stats.rows} rows to {args.out}; fit them with `swarmlink radio calibrate`")
-    return 0
+        finally:
+            if truth is not None:
+                truth.close()
+        print(f"recorded {stats.rows} rows to {args.out}; fit them: `swarmlink radio calibrate`")
+        return 0
+
+    return exit_code("swarmlink radio record", work)

@@ -1,14 +1,14 @@
-"""`swarmlink radio SUBCOMMAND`: tools for radios, with any driver picked by its spec string.
+"""`swarmlink radio SUBCOMMAND`: radio bring-up tools, with any driver picked by its spec string.
 
 Subcommands are listed in `SUBCOMMANDS` (name -> ("module[:attribute]", help)); the target has
-`configure(parser)` and `run(args) -> int`, and is imported only when its subcommand runs. Add a
-subcommand with one line there.
+`configure(parser)` and `run(args) -> int`. Only the chosen subcommand's module is imported (and
+configured): `swarmlink radio --help` and `swarmlink radio listen` never import calibrate's numpy
+and scipy. Add a subcommand with one line there.
 
     swarmlink radio listen SPEC [--key HEX] [--count N] [--duration-s T] [--json]
 
 `listen` prints every frame as it arrives: time, source, RSSI/range, and the swarm message when
-it decodes (or why it does not). It is the one place in radio_drivers that looks inside payloads:
-it imports companion.protocol lazily; the drivers themselves never decode.
+it decodes (or why it does not). The drivers never decode; these tools do (companion.protocol).
 """
 
 from __future__ import annotations
@@ -18,17 +18,22 @@ import asyncio
 import importlib
 import json
 import math
-import sys
 from typing import Any
 
-from radio_drivers.errors import RadioError
+from companion.bringup.args import add_key_arguments, exit_code, key_from_args
 
 #: name -> ("module[:attribute]", one-line help). Add a line here for a new subcommand.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "listen": ("radio_drivers.cli:Listen", "print frames as they arrive (any driver)"),
-    "scan": ("radio_drivers.scan", "live table of neighbours heard: RSSI/range, rate, failures"),
-    "record": ("radio_drivers.record", "record distance/RSSI/bearing samples for calibrate"),
-    "calibrate": ("radio_drivers.calibrate", "fit Pn/gamma (eq. 3) and lobes from a CSV, plot"),
+    "listen": ("companion.bringup.cli:Listen", "print frames as they arrive (any driver)"),
+    "scan": (
+        "companion.bringup.scan",
+        "live table of neighbours heard: RSSI/range, rate, failures",
+    ),
+    "record": ("companion.bringup.record", "record distance/RSSI/bearing samples for calibrate"),
+    "calibrate": (
+        "companion.bringup.calibrate",
+        "fit Pn/gamma (eq. 3) and lobes from a CSV, plot",
+    ),
 }
 
 
@@ -39,17 +44,22 @@ def _load(target: str) -> Any:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    """Add one sub-parser per subcommand (each configured by its own module, lazily)."""
-    sub = parser.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
-    for name, (target, help_) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
-        p.set_defaults(_target=target)
-        _load(target).configure(p)
+    """Name the subcommands without importing them; `run` configures the chosen one."""
+    lines = "\n".join(f"  {name:<11}{help_}" for name, (_, help_) in SUBCOMMANDS.items())
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = f"subcommands:\n{lines}\n\nRun `{parser.prog} SUBCOMMAND --help` for options."
+    parser.add_argument("subcommand", choices=list(SUBCOMMANDS), metavar="SUBCOMMAND")
+    parser.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the chosen subcommand."""
-    return int(_load(args._target).run(args) or 0)
+    """Import, configure and run the chosen subcommand with the rest of the arguments."""
+    target, help_ = SUBCOMMANDS[args.subcommand]
+    tool = _load(target)
+    prog = f"swarmlink radio {args.subcommand}"
+    parser = argparse.ArgumentParser(prog=prog, description=help_)
+    tool.configure(parser)
+    return int(tool.run(parser.parse_args(args.args)) or 0)
 
 
 class Listen:
@@ -58,7 +68,7 @@ class Listen:
     @staticmethod
     def configure(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("spec", help="radio spec, e.g. zenoh:demo/9?connect=tcp/127.0.0.1:7447")
-        parser.add_argument("--key", help="swarm key as hex, to check tags of keyed swarms")
+        add_key_arguments(parser, key_file=False)
         parser.add_argument("--count", type=int, default=0, help="stop after N frames (0: never)")
         parser.add_argument(
             "--duration-s", type=float, default=0.0, help="stop after T s (0: never)"
@@ -67,27 +77,19 @@ class Listen:
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
-        key = None
-        if args.key:
-            try:
-                key = bytes.fromhex(args.key)
-            except ValueError:
-                print(f"swarmlink radio listen: --key {args.key!r} is not hex", file=sys.stderr)
-                return 2
-        try:
+        """Listen until stopped; 2 on a bad spec or key, 1 when the radio fails."""
+
+        def work() -> int:
+            key = key_from_args(args)
             return asyncio.run(_listen(args.spec, key, args.count, args.duration_s, args.json))
-        except ValueError as exc:  # bad spec or key (RadioSpecError, MessageKeyError)
-            print(f"swarmlink radio listen: {exc}", file=sys.stderr)
-            return 2
-        except RadioError as exc:  # the medium failed
-            print(f"swarmlink radio listen: {exc}", file=sys.stderr)
-            return 1
+
+        return exit_code("swarmlink radio listen", work)
 
 
 async def _listen(
-    spec: str, key: bytes | None, count: int, duration_s: float, as_json: bool
+    spec: str, key: bytes | list[bytes] | None, count: int, duration_s: float, as_json: bool
 ) -> int:
-    from companion import protocol  # the CLI, not a driver, decodes (see the module docstring)
+    from companion import protocol
     from companion.errors import CompanionError
     from radio_drivers import open_radio
 

@@ -11,12 +11,12 @@ import pytest
 import zenoh
 
 from companion import protocol
+from companion.bringup import calibrate
+from companion.bringup.record import ZenohTruth, distance_and_bearing, record
 from companion.core.types import NeighbourMessage
-from radio_drivers import calibrate
+from companion.truth import TruthPose, truth_key
 from radio_drivers.memory import MemoryMedium
-from radio_drivers.record import Pose, ZenohTruth, distance_and_bearing, record
 from radio_drivers.zenoh import session_config
-from sitl_harness.truth import TruthPose, truth_key
 from tests.conftest import free_port
 
 
@@ -106,8 +106,12 @@ async def test_record_refuses_ambiguous_arguments(tmp_path):
         await record("mem:x/y", tmp_path / "a.csv", distance_m=-1.0)
 
 
+def _pose(north_m: float, east_m: float, height_m: float, yaw_rad: float) -> TruthPose:
+    return TruthPose("0", 0.0, north_m, east_m, height_m, yaw_rad)
+
+
 def test_geometry():
-    d, b = distance_and_bearing(Pose(0, 0, 1, math.pi / 2), Pose(0, 2, 1, 0))
+    d, b = distance_and_bearing(_pose(0, 0, 1, math.pi / 2), _pose(0, 2, 1, 0))
     assert (d, b) == (pytest.approx(2.0), pytest.approx(0.0))  # facing east, neighbour ahead
-    d, b = distance_and_bearing(Pose(0, 0, 0, 0), Pose(0, 2, 0, 0))
+    d, b = distance_and_bearing(_pose(0, 0, 0, 0), _pose(0, 2, 0, 0))
     assert b == pytest.approx(math.pi / 2)  # facing north, neighbour to the right (east)

@@ -11,13 +11,13 @@ import threading
 import zenoh
 
 from companion import protocol
+from companion.bringup.cli import SUBCOMMANDS
 from companion.core.types import NeighbourMessage
+from companion.truth import TruthPose, truth_key
 from radio_drivers import open_radio
-from radio_drivers.cli import SUBCOMMANDS
 from radio_drivers.zenoh import session_config
 from sitl_harness.air import AirConfig, AirNode
 from sitl_harness.channel import ChannelParams
-from sitl_harness.truth import TruthPose, truth_key
 
 KEY = bytes(range(100, 132))
 
@@ -95,8 +95,8 @@ async def test_listen_prints_decoded_messages_and_why_others_do_not_decode(tcp_p
 
 
 def test_human_readable_line():
+    from companion.bringup.cli import _format
     from radio_drivers import Frame
-    from radio_drivers.cli import _format
 
     msg = protocol.decode(protocol.encode(NeighbourMessage(7, 3, 1.0, 0.0, 0.5, 2.0, 1)))
     line = _format(Frame(b"x" * 16, "7", 1.0, -71.04, None), 1.5, msg, None, False)
@@ -104,3 +104,17 @@ def test_human_readable_line():
     assert "range" not in line
     bad = _format(Frame(b"x", "7", 1.0, None, 2.5), 1.5, None, "MessageLengthError: x", False)
     assert "range   2.50 m" in bad and "not a swarm message (MessageLengthError" in bad
+
+
+def test_only_the_chosen_subcommand_is_imported():
+    code = (
+        "import sys\n"
+        "from swarmlink.cli import main\n"
+        "assert main(['radio', 'listen', 'nope:x']) == 2\n"
+        "print(sorted(m for m in sys.modules if m.startswith('companion.bringup.')))\n"
+        "print('scipy' in sys.modules, 'matplotlib' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    ).stdout.splitlines()
+    assert out == ["['companion.bringup.args', 'companion.bringup.cli']", "False False"]

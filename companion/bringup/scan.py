@@ -3,9 +3,9 @@
 One row per link-level source: the swarm id its messages carry, RSSI and/or range (last, mean,
 SD over the last `window` frames), the message rate over the last `rate_window_s`, and how many
 of its frames failed to decode or to authenticate, and why (the reasons of
-companion.protocol.REJECT_REASONS, e.g. `bad_tag 12, untagged 3`). Decoding (companion.protocol,
-imported lazily) happens here, in a tool, never in a driver. `--key-file` takes a swarm key file
-(both keys of a changeover verify, see companion/keys.py).
+companion.protocol.REJECT_REASONS, e.g. `bad_tag 12, untagged 3`). Decoding happens here, in a
+tool, never in a driver. `--key-file` takes a swarm key file (both keys of a changeover verify,
+see companion/keys.py).
 """
 
 from __future__ import annotations
@@ -19,8 +19,11 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any
 
+from companion import protocol
+from companion.bringup.args import add_key_arguments, exit_code, key_from_args
+from companion.errors import CompanionError, MessageAuthError, MessageDecodeError
+from radio_drivers import open_radio
 from radio_drivers.base import Frame
-from radio_drivers.errors import RadioError
 
 WINDOW_FRAMES = 100
 RATE_WINDOW_S = 5.0
@@ -131,9 +134,6 @@ def classify_why(
     payload: bytes, key: bytes | list[bytes] | None
 ) -> tuple[int | None, str | None, str | None]:
     """As `classify`, plus the failure's exact reason (companion.protocol.REJECT_REASONS)."""
-    from companion import protocol
-    from companion.errors import CompanionError, MessageAuthError, MessageDecodeError
-
     try:
         return protocol.decode(payload, key).sender_id, None, None
     except MessageAuthError as exc:
@@ -146,9 +146,6 @@ def classify_why(
 
 def classify(payload: bytes, key: bytes | None) -> tuple[int | None, str | None]:
     """(sender id, None) for a good swarm message, (None, "auth" or "decode") otherwise."""
-    from companion import protocol
-    from companion.errors import CompanionError, MessageAuthError
-
     try:
         return protocol.decode(payload, key).sender_id, None
     except MessageAuthError:
@@ -168,8 +165,6 @@ async def scan(
     live: bool | None = None,
 ) -> NeighbourTable:
     """Listen on `spec`, redraw the table every `refresh_s`, return it at the end."""
-    from radio_drivers import open_radio
-
     out = out or sys.stdout
     live = out.isatty() if live is None else live
     table = NeighbourTable()
@@ -217,10 +212,7 @@ def _draw(table: NeighbourTable, now_s: float, out: Any, live: bool) -> None:
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of `swarmlink radio scan`."""
     parser.add_argument("spec", help="radio spec, e.g. ble:usb:0 or uwb-linktrack:/dev/ttyUSB0")
-    parser.add_argument("--key", help="swarm key as hex, to check tags of keyed swarms")
-    parser.add_argument(
-        "--key-file", help="swarm key file (mode 0600; both keys of a changeover verify)"
-    )
+    add_key_arguments(parser)
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after T s (0: never)")
     parser.add_argument("--count", type=int, default=0, help="stop after N frames (0: never)")
     parser.add_argument("--refresh-s", type=float, default=1.0, help="redraw period")
@@ -228,35 +220,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Scan until stopped; 2 on a bad spec or key, 1 when the radio fails."""
-    key = None
-    if args.key:
-        try:
-            key = bytes.fromhex(args.key)
-        except ValueError:
-            print(f"swarmlink radio scan: --key {args.key!r} is not hex", file=sys.stderr)
-            return 2
-    if getattr(args, "key_file", None):
-        from companion.keys import load_swarm_keys
 
-        try:
-            key = list(load_swarm_keys(args.key_file).accepted)
-        except ValueError as exc:  # KeyFileError: unsafe mode, missing, malformed
-            print(f"swarmlink radio scan: {exc}", file=sys.stderr)
-            return 2
-    try:
-        asyncio.run(
-            scan(
-                args.spec,
-                key,
-                duration_s=args.duration_s,
-                count=args.count,
-                refresh_s=args.refresh_s,
-            )
+    def work() -> int:
+        key = key_from_args(args)
+        coro = scan(
+            args.spec, key, duration_s=args.duration_s, count=args.count, refresh_s=args.refresh_s
         )
-    except ValueError as exc:
-        print(f"swarmlink radio scan: {exc}", file=sys.stderr)
-        return 2
-    except RadioError as exc:
-        print(f"swarmlink radio scan: {exc}", file=sys.stderr)
-        return 1
-    return 0
+        asyncio.run(coro)
+        return 0
+
+    return exit_code("swarmlink radio scan", work)

@@ -10,8 +10,8 @@ import pytest
 
 pytest.importorskip("scipy")
 
+from companion.bringup import calibrate  # noqa: E402
 from companion.config import EkfConfig  # noqa: E402
-from radio_drivers import calibrate  # noqa: E402
 from sitl_harness.channel import ChannelParams, sample_links  # noqa: E402
 
 TRUE_LOBES = (2.0, -1.0, 0.5, 1.5, -0.8, 0.3)
@@ -124,7 +124,7 @@ def test_cli_updates_a_daemon_config_in_place(tmp_path):
 
     from companion.config import load_config
 
-    example = Path(__file__).resolve().parents[2] / "configs" / "companion.example.toml"
+    example = Path(__file__).resolve().parents[3] / "configs" / "companion.example.toml"
     cfg = tmp_path / "drone.toml"
     cfg.write_text(example.read_text())
     params = ChannelParams(pn_dbm=-66.0, gamma=2.8, rssi_noise_db=3.0, lobes=False)

@@ -6,10 +6,10 @@ import asyncio
 import io
 
 from companion import protocol
+from companion.bringup.scan import NeighbourTable, scan
 from companion.core.types import NeighbourMessage
 from radio_drivers.base import Frame
 from radio_drivers.memory import MemoryMedium
-from radio_drivers.scan import NeighbourTable, scan
 
 KEY = bytes(range(32))
 
