@@ -441,10 +441,6 @@ class SwarmCodec:
         self.replay = ReplayWindow(window)
         self.stats = AuthStats()
 
-    @property
-    def keyed(self) -> bool:
-        return self.key is not None
-
     def encode(self, message: NeighbourMessage) -> bytes:
         return encode(message, self.key)
 

@@ -53,11 +53,6 @@ class SquareArena:
     def centre_ne_m(self) -> NDArray[np.float64]:
         return self.min_ne_m + self.side_m / 2
 
-    def corners_ne_m(self) -> NDArray[np.float64]:
-        """The four corners: south-west, south-east, north-east, north-west (north, east)."""
-        s = self.side_m
-        return self.min_ne_m + np.array([[0.0, 0.0], [0.0, s], [s, s], [s, 0.0]])
-
     def border_distance_m(self, pos_ne_m: ArrayLike) -> NDArray[np.float64]:
         """Distance to the nearest border (negative outside), for any leading shape (..., 2)."""
         rel = np.abs(np.asarray(pos_ne_m, dtype=float) - self.centre_ne_m)
@@ -81,12 +76,6 @@ def segment_min_distance_m(rel0: ArrayLike, rel1: ArrayLike) -> NDArray[np.float
     s = np.clip(-np.sum(a * d, axis=-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
     closest = a + s[..., None] * d
     return np.linalg.norm(closest, axis=-1)
-
-
-def pair_distances_m(pos_ne_m: ArrayLike) -> NDArray[np.float64]:
-    """Centre distances of every pair (..., N, 2) -> (..., N, N)."""
-    p = np.asarray(pos_ne_m, dtype=float)
-    return np.linalg.norm(p[..., None, :, :] - p[..., :, None, :], axis=-1)
 
 
 def find_collisions(

@@ -1,10 +1,23 @@
-"""Shared test helpers: free loopback ports for tests that open real sockets."""
+"""Shared test helpers: free loopback ports, and waiting for a condition (async and blocking).
+
+`until` / `wait_until` are the one polling helper of the suite: poll `condition()` until it is
+true, fail with `what` (and `detail()`, e.g. a daemon's stats) after `timeout_s`, and call
+`alive()` on every poll so a test waiting on a process or task learns at once that it died
+(`alive` raises, or returns False) instead of waiting for the timeout. Both return the monotonic
+time at which the condition held.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import socket
+import time
+from collections.abc import Callable
+from typing import Any
 
 import pytest
+
+POLL_S = 0.02
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -22,3 +35,56 @@ def tcp_port() -> int:
 @pytest.fixture
 def udp_port() -> int:
     return free_port(socket.SOCK_DGRAM)
+
+
+def _check(
+    condition: Callable[[], Any],
+    what: str,
+    deadline: float,
+    timeout_s: float,
+    alive: Callable[[], Any] | None,
+    detail: Callable[[], Any] | None,
+) -> bool:
+    if condition():
+        return True
+    if alive is not None and alive() is False:
+        raise AssertionError(f"stopped while waiting for {what}{_detail(detail)}")
+    if time.monotonic() > deadline:
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}{_detail(detail)}")
+    return False
+
+
+def _detail(detail: Callable[[], Any] | None) -> str:
+    return "" if detail is None else f": {detail()}"
+
+
+async def until(
+    condition: Callable[[], Any],
+    timeout_s: float = 30.0,
+    what: str = "the condition",
+    *,
+    poll_s: float = POLL_S,
+    alive: Callable[[], Any] | None = None,
+    detail: Callable[[], Any] | None = None,
+) -> float:
+    """Await `condition()` becoming true, polling every `poll_s` without blocking the loop."""
+    deadline = time.monotonic() + timeout_s
+    while not _check(condition, what, deadline, timeout_s, alive, detail):
+        await asyncio.sleep(poll_s)
+    return time.monotonic()
+
+
+def wait_until(
+    condition: Callable[[], Any],
+    timeout_s: float = 30.0,
+    what: str = "the condition",
+    *,
+    poll_s: float = 0.05,
+    alive: Callable[[], Any] | None = None,
+    detail: Callable[[], Any] | None = None,
+) -> float:
+    """As `until`, blocking (for tests without an event loop)."""
+    deadline = time.monotonic() + timeout_s
+    while not _check(condition, what, deadline, timeout_s, alive, detail):
+        time.sleep(poll_s)
+    return time.monotonic()

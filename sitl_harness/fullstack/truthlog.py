@@ -68,7 +68,6 @@ class TruthRecorder:
         self._channels: dict[str, int] = {}
         self._lock = threading.Lock()
         self._latest: dict[str, TruthPose] = {}
-        self._latest_rx: dict[str, float] = {}
         self._last_flush: float | None = None
         self.flush_interval_s = flush_interval_s
         self.count = 0
@@ -100,7 +99,6 @@ class TruthRecorder:
             if self._closed:
                 return
             self._latest[pose.node] = pose
-            self._latest_rx[pose.node] = rx_t_s
             channel = self._channels.get(pose.node)
             if channel is None:
                 channel = self._writer.register_channel(
@@ -120,11 +118,6 @@ class TruthRecorder:
         """The newest pose of every node seen so far."""
         with self._lock:
             return dict(self._latest)
-
-    def latest_rx_t_s(self) -> dict[str, float]:
-        """When (recorder monotonic) each node's newest pose arrived."""
-        with self._lock:
-            return dict(self._latest_rx)
 
     def close(self) -> None:
         """Stop listening, write the MCAP summary and close the file; idempotent."""

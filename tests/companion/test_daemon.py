@@ -26,6 +26,7 @@ from companion.daemon import Daemon
 from companion.errors import DaemonError, VehicleNotFoundError
 from companion.flightlog import read_flightlog
 from tests.conftest import free_port
+from tests.conftest import until as shared_until
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
@@ -240,12 +241,8 @@ async def test_link_loss_is_noticed_logged_and_survived(tmp_path, procs):
     run = asyncio.create_task(daemon.run())
 
     async def until(cond, what: str, timeout_s: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not cond():
-            if run.done():
-                run.result()
-            assert time.monotonic() < deadline, f"timed out waiting for {what}: {daemon.stats}"
-            await asyncio.sleep(0.05)
+        alive = lambda: run.result() if run.done() else None  # noqa: E731 (raises if it failed)
+        await shared_until(cond, timeout_s, what, alive=alive, detail=lambda: daemon.stats)
 
     try:
         await until(lambda: daemon.stats.setpoints >= 10, "setpoints")

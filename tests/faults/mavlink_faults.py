@@ -13,7 +13,6 @@ import asyncio
 import contextlib
 import random
 import socket
-import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ from companion.daemon import Daemon
 from sitl_harness.vehicle import VehicleServer
 from sitl_harness.vehicle_model import VehicleConfig
 from tests.conftest import free_port
+from tests.conftest import until as shared_until
 
 
 class FaultyVehicle(VehicleServer):
@@ -91,14 +91,13 @@ async def flying(daemon: Daemon) -> AsyncIterator[Callable[..., Any]]:
     """Run the daemon until it streams setpoints; yields `until(cond, what)`; stops it after."""
     run = asyncio.create_task(daemon.run())
 
+    def alive() -> bool:
+        if run.done():
+            run.result()  # the daemon died: show why
+        return not run.done()
+
     async def until(cond: Callable[[], bool], what: str, timeout_s: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not cond():
-            if run.done():
-                run.result()  # the daemon died: show why
-                raise AssertionError(f"the daemon stopped while waiting for {what}")
-            assert time.monotonic() < deadline, f"timed out waiting for {what}: {daemon.stats}"
-            await asyncio.sleep(0.02)
+        await shared_until(cond, timeout_s, what, alive=alive, detail=lambda: daemon.stats)
 
     try:
         await until(lambda: daemon.stats.setpoints >= 5, "the daemon to command the vehicle")

@@ -26,7 +26,6 @@ import os
 import signal
 import socket
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,7 +39,7 @@ from companion.flightlog import LogRecord, read_flightlog
 from radio_drivers.zenoh import session_config
 from sitl_harness.truth import TruthPose, truth_key
 from tests.companion.test_daemon import Procs
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_until
 from tests.faults import faulty_radio
 
 SWARM = "faults"
@@ -109,13 +108,6 @@ class Lines:
         return False
 
 
-def _wait(cond: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
-
-
 def _daemon_config(tmp: Path, node: int, port: int, endpoint: str, radio: str) -> Path:
     cfg = drone_config(
         node,
@@ -175,7 +167,11 @@ def faulted(tmp_path_factory) -> Run:
         out1, out2 = Lines(procs, d1), Lines(procs, d2)
 
         def both_tracking() -> None:  # before each fault: the two drones hear each other
-            _wait(lambda: out1.tracking(2) and out2.tracking(1), "the drones to hear each other")
+            wait_until(
+                lambda: out1.tracking(2) and out2.tracking(1),
+                what="the drones to hear each other",
+                timeout_s=WAIT_S,
+            )
 
         both_tracking()
 
@@ -228,16 +224,16 @@ def faulted(tmp_path_factory) -> Run:
             last = run.truth2[-1]
             return abs(math.hypot(last.vn_mps, last.ve_mps) - 0.5) < 0.05
 
-        _wait(cruising, "drone 2 to cruise at the nominal 0.5 m/s")
+        wait_until(cruising, what="drone 2 to cruise at the nominal 0.5 m/s", timeout_s=WAIT_S)
         m = out1.mark()
         run.marks["daemon_kill"] = time.monotonic()
         procs.kill(d2)
         out1.wait("neighbour_lost: neighbour 2", m)
         t_kill = run.marks["daemon_kill"]
-        _wait(
+        wait_until(
             lambda: any(p.t_s > t_kill + 2.0 and math.hypot(p.vn_mps, p.ve_mps) < 0.05
                         for p in run.truth2[-40:]),
-            "vehicle 2 to stop on its own",
+            what="vehicle 2 to stop on its own",
             timeout_s=20.0,
         )  # fmt: skip
 

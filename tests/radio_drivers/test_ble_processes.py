@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,7 +16,7 @@ pytest.importorskip("bumble")
 
 from radio_drivers.ble import BleDriver  # noqa: E402
 from radio_drivers.registry import open_radio  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
+from tests.conftest import free_port, wait_until  # noqa: E402
 from tests.radio_drivers.test_ble import WAIT_S, heard  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -35,13 +34,13 @@ def _listening_ports() -> set[int]:
 
 
 def _wait_listening(proc: subprocess.Popen, ports: list[int], timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not set(ports) <= _listening_ports():
-        if proc.poll() is not None:
-            raise AssertionError(f"controllers process exited with {proc.returncode}")
-        if time.monotonic() > deadline:
-            raise AssertionError(f"controllers never listened on {ports}")
-        time.sleep(0.05)
+    wait_until(
+        lambda: set(ports) <= _listening_ports(),
+        timeout_s,
+        f"controllers to listen on {ports}",
+        alive=lambda: proc.poll() is None,
+        detail=lambda: f"exit code {proc.poll()}",
+    )
 
 
 @contextlib.contextmanager

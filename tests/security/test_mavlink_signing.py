@@ -13,7 +13,6 @@ import os
 import secrets
 import socket
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -29,7 +28,7 @@ from companion.flightlog import read_flightlog
 from sitl_harness.vehicle import VehicleServer
 from swarmlink.cli import main as swarmlink_main
 from tests.companion.autopilot.vehicle_process import running_vehicle
-from tests.conftest import free_port
+from tests.conftest import free_port, until
 from tests.faults.mavlink_faults import running_vehicle as vehicle_in_loop
 
 KEY = bytes.fromhex("5f0c" * 16)
@@ -49,13 +48,6 @@ def vehicle(
 ) -> contextlib.AbstractAsyncContextManager[VehicleServer]:
     """A built-in vehicle in this event loop on udpin:127.0.0.1:port."""
     return vehicle_in_loop(port, flavour, cls=VehicleServer, signing=signing)
-
-
-async def until(condition: Callable[[], bool], what: str, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        await asyncio.sleep(0.02)
 
 
 # -- a signed session flies --------------------------------------------------------------------
@@ -79,10 +71,12 @@ async def test_a_signed_daemon_flies_the_vehicle_that_requires_signing(tmp_path:
         daemon = Daemon(cfg)
         run = asyncio.create_task(daemon.run())
         try:
-            await until(lambda: run.done() or daemon.stats.setpoints >= 10, "setpoints")
+            await until(lambda: run.done() or daemon.stats.setpoints >= 10, what="setpoints")
             if run.done():
                 run.result()
-            await until(lambda: server.vehicle.setpoints_received >= 5, "setpoints at the vehicle")
+            await until(
+                lambda: server.vehicle.setpoints_received >= 5, what="setpoints at the vehicle"
+            )
             v = server.vehicle
             assert v.armed and v.mode == "GUIDED" and v.height_m > 0.9
             daemon.stop("test done")
@@ -91,7 +85,7 @@ async def test_a_signed_daemon_flies_the_vehicle_that_requires_signing(tmp_path:
             if not run.done():
                 daemon.stop("teardown")
                 await asyncio.wait_for(run, 30.0)
-        await until(lambda: server.vehicle.mode == "LAND", "the shutdown action (land)")
+        await until(lambda: server.vehicle.mode == "LAND", what="the shutdown action (land)")
         vehicle_checks = dict(server.codec.signing_stats)
     # every packet each way was signed with the key and accepted; nothing else was seen
     assert vehicle_checks.keys() == {"signed"} and vehicle_checks["signed"] > 20
@@ -121,7 +115,9 @@ async def test_an_unsigned_client_is_refused_counted_and_has_no_effect() -> None
             for _ in range(5):
                 await ap.send_velocity_ne(1.0, 0.0, 0.0)
                 await asyncio.sleep(0.05)
-            await until(lambda: server.codec.signing_stats["unsigned"] >= 8, "refusals counted")
+            await until(
+                lambda: server.codec.signing_stats["unsigned"] >= 8, what="refusals counted"
+            )
         v = server.vehicle
         assert not v.armed and v.setpoints_received == 0 and v.mode == "AUTO.LOITER"
         assert server.codec.received == 0  # not one of its packets was handled
@@ -182,21 +178,21 @@ async def test_replays_and_stale_streams_are_refused_fresh_streams_accepted() ->
         recorded_arm = command(gcs, True)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s1:
             s1.sendto(recorded_arm, addr)
-            await until(lambda: v.armed, "armed by a signed command")
+            await until(lambda: v.armed, what="armed by a signed command")
             s1.sendto(command(gcs, False), addr)
-            await until(lambda: not v.armed, "disarmed by a signed command")
+            await until(lambda: not v.armed, what="disarmed by a signed command")
         # the recorded ARM, re-sent later from another address: same stream, old timestamp
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s2:
             s2.sendto(recorded_arm, addr)
-            await until(lambda: checks["replayed"] == 1, "the replay refused")
+            await until(lambda: checks["replayed"] == 1, what="the replay refused")
             # a new stream whose timestamps are two minutes old (a recording of another link)
             old = MavlinkCodec(255, 190, MavlinkSigning(KEY, link_id=2), lambda: time.time() - 120)
             s2.sendto(command(old, True), addr)
-            await until(lambda: checks["stale_stream"] == 1, "the stale stream refused")
+            await until(lambda: checks["stale_stream"] == 1, what="the stale stream refused")
             assert not v.armed
             # a new stream with current timestamps is a legitimate new link
             s2.sendto(command(MavlinkCodec(255, 190, MavlinkSigning(KEY, link_id=3)), True), addr)
-            await until(lambda: v.armed, "armed by a new, fresh stream")
+            await until(lambda: v.armed, what="armed by a new, fresh stream")
         assert checks["signed"] == 3 and checks["replayed"] == 1 and checks["stale_stream"] == 1
 
 

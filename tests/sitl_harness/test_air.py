@@ -16,6 +16,7 @@ from sitl_harness.air import AirConfig, AirNode, AirNodeError
 from sitl_harness.channel import ChannelParams
 from sitl_harness.errors import ParameterError
 from sitl_harness.truth import TruthPose, truth_key
+from tests.conftest import until
 
 
 class TruthPublisher:
@@ -44,14 +45,6 @@ class TruthPublisher:
         self.session.close()
 
 
-async def wait_until(condition, timeout_s: float = 10.0) -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not condition():
-        assert loop.time() < deadline, "condition not reached"
-        await asyncio.sleep(0.01)
-
-
 def quiet_channel(**kw) -> ChannelParams:
     base = dict(rssi_noise_db=0.0, lobes=False, uwb_noise_m=0.0, measure="both")
     base.update(kw)
@@ -63,7 +56,7 @@ async def test_delivers_with_model_measurements_and_skips_nodes_without_pose(tcp
     config = AirConfig("a", listen=(endpoint,), seed=1, channel=quiet_channel(max_range_m=5.0))
     poses = {"1": (0.0, 0.0, 0.0), "2": (0.0, 2.0, 0.0), "3": (10.0, 0.0, 0.0)}
     with AirNode(config) as air, TruthPublisher("a", endpoint, poses):
-        await wait_until(lambda: len(air.poses()) == 3)
+        await until(lambda: len(air.poses()) == 3)
         spec = f"zenoh:a/{{}}?connect={endpoint}"
         async with (
             open_radio(spec.format(1)) as r1,
@@ -80,7 +73,7 @@ async def test_delivers_with_model_measurements_and_skips_nodes_without_pose(tcp
             await r4.send(b"ghost")
             await r2.send(b"from-2")
             assert (await r1.recv(timeout_s=10.0)).payload == b"from-2"
-            await wait_until(lambda: air.stats.transmissions == 3)
+            await until(lambda: air.stats.transmissions == 3)
             await asyncio.sleep(0.2)
             assert r3.pending() == 0  # 10 m away: beyond max_range_m
             assert r4.pending() == 0  # no truth pose: hears nothing
@@ -95,7 +88,7 @@ async def test_delayed_links_arrive_in_order_and_uwb_only_has_no_rssi(tcp_port):
         AirNode(AirConfig("d", listen=(endpoint,), channel=channel)) as air,
         TruthPublisher("d", endpoint, {"1": (0.0, 0.0, 0.0), "2": (3.0, 4.0, 0.0)}),
     ):
-        await wait_until(lambda: len(air.poses()) == 2)
+        await until(lambda: len(air.poses()) == 2)
         async with (
             open_radio(f"zenoh:d/1?connect={endpoint}") as r1,
             open_radio(f"zenoh:d/2?connect={endpoint}") as r2,
@@ -117,11 +110,11 @@ async def test_stale_and_bad_truth_poses_are_refused(tcp_port):
         try:
             session.put(truth_key("s", "1"), TruthPose("1", 0, 0, 0, 1, 0).encode())
             session.put(truth_key("s", "2"), b"{not json")
-            await wait_until(lambda: air.stats.poses == 1 and air.stats.bad_pose == 1)
+            await until(lambda: air.stats.poses == 1 and air.stats.bad_pose == 1)
             await asyncio.sleep(0.3)  # pose of node 1 is now stale
             async with open_radio(f"zenoh:s/1?connect={endpoint}") as r1:
                 await r1.send(b"x")
-                await wait_until(lambda: air.stats.no_pose == 1)
+                await until(lambda: air.stats.no_pose == 1)
         finally:
             session.close()
 
@@ -138,7 +131,7 @@ async def test_client_mode_air_node_waits_for_and_joins_an_existing_router(tcp_p
         await asyncio.to_thread(starter.join, 30)
         assert air.endpoints == (endpoint,)
         with TruthPublisher("c", endpoint, {"1": (0.0, 0.0, 0.0), "2": (1.0, 0.0, 0.0)}):
-            await wait_until(lambda: len(air.poses()) == 2)
+            await until(lambda: len(air.poses()) == 2)
             async with (
                 open_radio(f"zenoh:c/1?connect={endpoint}") as r1,
                 open_radio(f"zenoh:c/2?connect={endpoint}") as r2,

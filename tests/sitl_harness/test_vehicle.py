@@ -19,7 +19,7 @@ from companion.autopilot.errors import LinkLostError
 from companion.autopilot.mavlink import MavlinkAutopilot
 from swarmlink.cli import main as swarmlink_main
 from tests.companion.autopilot.vehicle_process import ROOT, running_vehicle
-from tests.conftest import free_port
+from tests.conftest import free_port, until
 
 UDP = socket.SOCK_DGRAM
 
@@ -61,16 +61,6 @@ while True:                                      # 1 m/s north, heading 0, at 10
 """
 
 
-async def _until(condition, timeout_s: float, what: str, poll_s: float = 0.02) -> float:
-    """Poll until `condition()`; returns the monotonic time it became true."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(poll_s)
-    return time.monotonic()
-
-
 async def test_pymavlink_client_flies_ardupilot_vehicle_which_stops_3s_after_client_dies() -> None:
     port = free_port(UDP)
     with running_vehicle("ardupilot", f"udpin:127.0.0.1:{port}", 1, "--home", "2,3") as vehicle:
@@ -90,7 +80,7 @@ async def test_pymavlink_client_flies_ardupilot_vehicle_which_stops_3s_after_cli
                         raise AssertionError("pymavlink client died:\n" + client.stdout.read())
                     return (s := observer.latest) is not None and s.vn_mps > 0.95
 
-                await _until(following, 40.0, "the vehicle to follow the client's 1 m/s north")
+                await until(following, 40.0, "the vehicle to follow the client's 1 m/s north")
                 s = observer.latest
                 assert s.armed and s.mode == "GUIDED" and s.flavour == "ardupilot"
                 assert s.ve_mps == pytest.approx(0.0, abs=0.05)
@@ -101,7 +91,7 @@ async def test_pymavlink_client_flies_ardupilot_vehicle_which_stops_3s_after_cli
                 client.kill()
                 client.wait(timeout=10)
                 killed = time.monotonic()
-                stopped = await _until(
+                stopped = await until(
                     lambda: math.hypot(observer.latest.vn_mps, observer.latest.ve_mps) < 0.05,
                     20.0, "the vehicle to stop after its client died",
                 )  # fmt: skip
@@ -145,13 +135,13 @@ async def test_link_loss_is_seen_at_once_and_a_new_vehicle_on_the_endpoint_is_ad
                 await ap.wait_link(False, 10.0)
                 noticed = time.monotonic() - killed
             assert not ap.link_ok and noticed < 10.0
-            await _until(lambda: samples and not samples[-1].link_ok, 5.0, "a link-down sample")
+            await until(lambda: samples and not samples[-1].link_ok, 5.0, "a link-down sample")
             with pytest.raises(LinkLostError):
                 await ap.send_velocity_ne(0.5, 0.0, 0.0)
             with running_vehicle(flavour, vehicle_ep, 4, "--home", "30,40", "--distance-sensor"):
                 await ap.wait_link(True, 20.0)
                 # ArduPilot streams only on request: its new home proves we asked again
-                await _until(
+                await until(
                     lambda: ap.latest.link_ok and abs(ap.latest.own.north_m - 30) < 0.01,
                     20.0, "state from the new vehicle",
                 )  # fmt: skip
@@ -169,7 +159,7 @@ async def test_link_loss_is_seen_at_once_and_a_new_vehicle_on_the_endpoint_is_ad
                 assert ap.latest.height_source == "rangefinder"
                 assert ap.latest.own.height_m == pytest.approx(1.0, abs=0.1)
                 await ap.land()
-                await _until(lambda: not ap.latest.armed, 20.0, "landing and disarming")
+                await until(lambda: not ap.latest.armed, 20.0, "landing and disarming")
                 assert ap.malformed == 0 and ap.links_lost >= 1
         finally:
             collector.cancel()
@@ -203,7 +193,7 @@ async def test_truth_pose_is_published_on_zenoh() -> None:
             f"tcp/127.0.0.1:{zport}",
         )
         with running_vehicle("px4", f"udpin:127.0.0.1:{mport}", 9, *args):
-            await _until(lambda: len(poses) >= 5, 30.0, "truth poses")
+            await until(lambda: len(poses) >= 5, 30.0, "truth poses")
         sub.undeclare()
     finally:
         session.close()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import math
 import socket
-import time
 
 import pytest
 
@@ -13,6 +12,7 @@ from companion.autopilot import open_autopilot
 from companion.autopilot.errors import LinkLostError
 from tests.companion.autopilot.vehicle_process import running_vehicle
 from tests.conftest import free_port
+from tests.conftest import until as _until
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 
@@ -35,13 +35,6 @@ async def _first(stream, condition, timeout_s: float, what: str):
         return await asyncio.wait_for(scan(), timeout_s)
     except TimeoutError:
         raise AssertionError(f"timed out after {timeout_s} s waiting for {what}") from None
-
-
-async def _until(condition, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
-        await asyncio.sleep(0.02)
 
 
 async def test_mavsdk_connects_arms_takes_off_flies_offboard_and_stops() -> None:
