@@ -1,12 +1,18 @@
 """The results of a campaign: `DIR/results.sqlite`, one row per finished run written as it
 finishes, so a killed campaign resumes with only its missing runs (and `sitl_harness.batch.report`
 needs nothing else).
+
+The file appears atomically: its schema is written to a temporary file first, which is then
+hard-linked into place (never over an existing store), so a reader (`campaign report` on a
+running campaign, a test polling for rows) that finds `results.sqlite` always finds its tables.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import sqlite3
 import time
 from pathlib import Path
@@ -43,6 +49,27 @@ def _num(v: Any) -> float | None:
     return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
 
 
+def _create(path: Path) -> None:
+    """Write an empty store (schema, WAL mode) beside `path`, then link it into place.
+
+    `os.link` fails if `path` exists meanwhile (another process made it first): theirs is kept.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    db = sqlite3.connect(tmp)
+    try:
+        db.execute("PRAGMA journal_mode=WAL")  # persistent in the file header
+        db.executescript(_SCHEMA)
+        db.commit()
+    finally:
+        db.close()  # the last connection closing checkpoints and removes the -wal/-shm files
+    try:
+        with contextlib.suppress(FileExistsError):
+            os.link(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 class ResultStore:
     """`DIR/results.sqlite`: one row per finished run, written by one process (the parent)."""
 
@@ -53,6 +80,8 @@ class ResultStore:
             raise ResultsError(f"{path}: no campaign results here (run `swarmlink campaign` first)")
         self.dir.mkdir(parents=True, exist_ok=True)
         try:
+            if not path.exists():
+                _create(path)
             self.db = sqlite3.connect(path)
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("PRAGMA synchronous=NORMAL")

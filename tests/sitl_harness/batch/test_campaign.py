@@ -1,3 +1,4 @@
+import contextlib
 import json
 import signal
 import sqlite3
@@ -135,6 +136,15 @@ def _rows(out):
         ).fetchall()
 
 
+def _finished_runs(out) -> int:
+    """Runs the store holds so far (0 before it exists; read-only: never creates it)."""
+    path = out / "results.sqlite"
+    if not path.exists():
+        return 0
+    with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+        return db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+
+
 def test_tiny_campaign_runs_reports_and_skips_what_is_done(tmp_path, capsys):
     out = tmp_path / "tiny"
     res = run_campaign(load_campaign(TINY), out, jobs=1, quiet=True)
@@ -221,7 +231,7 @@ def test_resume_after_kill_finishes_only_what_is_missing(tmp_path):
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and proc.poll() is None:
             workers = workers or _children(proc.pid)
-            if (out / "results.sqlite").exists() and len(_rows(out)) >= 3:
+            if _finished_runs(out) >= 3:
                 break
             time.sleep(0.05)
         assert proc.poll() is None, (tmp_path / "campaign.log").read_text()
