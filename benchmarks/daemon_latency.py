@@ -50,6 +50,7 @@ from companion.config import drone_config, write_config
 from companion.core.types import NeighbourMessage
 from companion.flightlog import read_flightlog
 from radio_drivers.zenoh import RxMeta, rx_key, session_config
+from sitl_harness.fullstack.processes import ChildSpec, Supervisor, sigterm_as_interrupt
 
 REPO = Path(__file__).resolve().parents[1]
 SWARM = "bench"
@@ -128,28 +129,6 @@ class Neighbours:
             j = (j + 1) % self.n
 
 
-class Output:
-    """Reads a child's output lines in a thread (its pipe never fills); waits for a line."""
-
-    def __init__(self, proc: subprocess.Popen[str]) -> None:
-        self.lines: list[str] = []
-        self.done = threading.Event()
-        threading.Thread(target=self._read, args=(proc,), daemon=True).start()
-
-    def _read(self, proc: subprocess.Popen[str]) -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            self.lines.append(line)
-        self.done.set()
-
-    def wait_for(self, text: str, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not any(text in line for line in list(self.lines)):
-            if time.monotonic() > deadline or self.done.is_set():
-                raise RuntimeError(f"no {text!r}: {''.join(self.lines)[-1500:]}")
-            time.sleep(0.05)
-
-
 @dataclass
 class Rig:
     """A flying daemon beside a built-in vehicle, on a router this script hosts."""
@@ -157,60 +136,63 @@ class Rig:
     tmp: Path
     router: zenoh.Session
     key: bytes
-    daemon: subprocess.Popen[str]
+    daemon: subprocess.Popen
     log_path: Path
 
 
 @contextlib.contextmanager
 def flying_daemon(prefix: str, **config_sections: dict) -> Iterator[Rig]:
     """Start router, vehicle and `swarmlink fly` (sections override the generated config);
-    yield once the daemon has taken off; kill what is left and close the router afterwards."""
+    yield once the daemon has taken off; stop what is left and close the router afterwards.
+
+    The children run under `swarmlink sim`'s Supervisor (own process group, PR_SET_PDEATHSIG,
+    logs in the temporary directory): whatever kills this script, nothing it started outlives it.
+    """
     env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
-    children: list[subprocess.Popen[str]] = []
     with tempfile.TemporaryDirectory(prefix=prefix) as tmp_text:
         tmp = Path(tmp_text)
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         router = zenoh.open(session_config("router", listen=[endpoint]))
         try:
-            key = secrets.token_bytes(32)
-            key_path = tmp / "swarm.key"
-            key_path.write_text(key.hex())
-            key_path.chmod(0o600)
-            port = free_port(socket.SOCK_DGRAM)
-            vehicle = subprocess.Popen(
-                [sys.executable, "-m", "swarmlink", "vehicle", "--flavour", "ardupilot",
-                 "--mavlink", f"udpin:127.0.0.1:{port}", "--id", str(NODE), "--home", "2,2"],
-                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                start_new_session=True,
-            )  # fmt: skip
-            children.append(vehicle)
-            Output(vehicle).wait_for("listening", 30.0)
-            log_path = tmp / "daemon.mcap"
-            cfg = drone_config(
-                NODE,
-                swarm=SWARM,
-                key_file=str(key_path),
-                autopilot={"connection": f"udpout:127.0.0.1:{port}", "connect_timeout_s": 30.0},
-                radio={"spec": f"zenoh:{{swarm}}/{{node}}?connect={endpoint}"},
-                flight={"arm_and_takeoff": True, "takeoff_height_m": 1.0},
-                log={"path": str(log_path)},
-                **config_sections,
-            )
-            daemon = subprocess.Popen(
-                [sys.executable, "-m", "swarmlink", "fly", "--config",
-                 str(write_config(cfg, tmp / "drone.toml"))],
-                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                start_new_session=True,
-            )  # fmt: skip
-            children.append(daemon)
-            progress("waiting for the daemon to take off")
-            Output(daemon).wait_for("started: node 1 flying", 60.0)
-            yield Rig(tmp, router, key, daemon, log_path)
+            with Supervisor(tmp / "logs") as sup:
+                key = secrets.token_bytes(32)
+                key_path = tmp / "swarm.key"
+                key_path.write_text(key.hex())
+                key_path.chmod(0o600)
+                port = free_port(socket.SOCK_DGRAM)
+                vehicle = sup.start(ChildSpec(
+                    "vehicle",
+                    [sys.executable, "-m", "swarmlink", "vehicle", "--flavour", "ardupilot",
+                     "--mavlink", f"udpin:127.0.0.1:{port}", "--id", str(NODE), "--home", "2,2"],
+                    env=env,
+                ))  # fmt: skip
+                sup.wait_for_log(vehicle, "listening", 30.0)
+                log_path = tmp / "daemon.mcap"
+                cfg = drone_config(
+                    NODE,
+                    swarm=SWARM,
+                    key_file=str(key_path),
+                    autopilot={
+                        "connection": f"udpout:127.0.0.1:{port}",
+                        "connect_timeout_s": 30.0,
+                    },
+                    radio={"spec": f"zenoh:{{swarm}}/{{node}}?connect={endpoint}"},
+                    flight={"arm_and_takeoff": True, "takeoff_height_m": 1.0},
+                    log={"path": str(log_path)},
+                    **config_sections,
+                )
+                config_path = write_config(cfg, tmp / "drone.toml")
+                daemon = sup.start(ChildSpec(
+                    "daemon",
+                    [sys.executable, "-m", "swarmlink", "fly", "--config", str(config_path)],
+                    env=env,
+                    stage=1,
+                    stop_signal=signal.SIGTERM,
+                ))  # fmt: skip
+                progress("waiting for the daemon to take off")
+                sup.wait_for_log(daemon, "started: node 1 flying", 60.0)
+                yield Rig(tmp, router, key, daemon.popen, log_path)
         finally:
-            for child in children:
-                if child.poll() is None:
-                    os.kill(child.pid, signal.SIGKILL)
-                child.wait(timeout=10)
             router.close()
 
 
@@ -305,4 +287,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    with sigterm_as_interrupt():  # SIGTERM (e.g. `timeout`) stops the children in order
+        sys.exit(main())

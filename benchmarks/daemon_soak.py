@@ -37,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from daemon_latency import Neighbours, flying_daemon, latencies_ms  # noqa: E402
 
 from companion.flightlog import read_flightlog  # noqa: E402
+from sitl_harness.fullstack.processes import sigterm_as_interrupt  # noqa: E402
 
 N_RSS_SAMPLES = 10
 
@@ -152,4 +153,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    with sigterm_as_interrupt():  # SIGTERM (e.g. `timeout`) stops the children in order
+        sys.exit(main())

@@ -30,6 +30,7 @@ import zenoh
 from radio_drivers.zenoh import RxMeta, ZenohDriver, rx_key, session_config
 from sitl_harness.air import AirConfig, spawn_air_process
 from sitl_harness.channel import ChannelParams
+from sitl_harness.fullstack.processes import sigterm_as_interrupt, supervised_popen
 from sitl_harness.truth import TruthPose, truth_key
 
 SWARM = "bench"
@@ -153,7 +154,7 @@ async def liveliness_loss_ms(endpoint: str) -> float:
         "print('ready', flush=True)\n"
         "time.sleep(600)\n"
     )
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    proc = supervised_popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
         async with ZenohDriver(SWARM, "98", connect=[endpoint]) as watcher:
@@ -207,4 +208,5 @@ async def main(quick: bool) -> dict[str, object]:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames, up to 20 nodes")
-    print(json.dumps(asyncio.run(main(parser.parse_args().quick))))
+    with sigterm_as_interrupt():  # SIGTERM (e.g. `timeout`) runs the clean-up
+        print(json.dumps(asyncio.run(main(parser.parse_args().quick))))

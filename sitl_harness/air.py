@@ -415,8 +415,11 @@ def spawn_air_process(
     """Start `swarmlink air` for `config` and return once it listens (AirNodeError if it fails).
 
     The caller owns the process: terminate() and wait() it. Its stdout is a pipe of text lines.
+    It dies with the caller (`supervised_popen`), whatever kills the caller.
     """
-    proc = subprocess.Popen(
+    from sitl_harness.fullstack.processes import supervised_popen
+
+    proc = supervised_popen(
         [*air_argv(config), *extra_args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -13,6 +13,10 @@ stderr go to its own log file, nothing lost; a crash is reported with the child'
 
 PR_SET_PDEATHSIG fires when the *thread* that forked the child exits: call `start` from the main
 thread (or a thread that lives as long as the run).
+
+`supervised_popen` is the same start-up (own process group, death with the parent) for callers
+that want a plain `subprocess.Popen` with pipes: benchmarks and tests that start processes use
+it, so nothing they start outlives them, whatever kills them.
 """
 
 from __future__ import annotations
@@ -144,6 +148,20 @@ def _child_setup(parent_pid: int) -> None:
         os._exit(1)
 
 
+def supervised_popen(argv: Sequence[str], **popen_kwargs: object) -> subprocess.Popen:
+    """`subprocess.Popen(argv, ...)` whose child dies with this process (SIGKILL by
+    PR_SET_PDEATHSIG, even when this process is SIGKILLed) in its own process group.
+
+    Call it from the main thread, or from a thread that lives as long as the child should (the
+    death signal fires when the forking thread exits). Other keyword arguments go to Popen;
+    `start_new_session=True` (a session is a process group too) replaces the group.
+    """
+    parent = os.getpid()
+    group = {} if popen_kwargs.get("start_new_session") else {"process_group": 0}
+    kwargs: dict[str, object] = {**group, "close_fds": True, **popen_kwargs}
+    return subprocess.Popen(list(argv), preexec_fn=lambda: _child_setup(parent), **kwargs)  # type: ignore[call-overload]
+
+
 def cpu_seconds(pid: int) -> float | None:
     """User + system CPU time a live process has used so far (None once it is gone)."""
     try:
@@ -191,18 +209,14 @@ class Supervisor:
         if spec.dump_stacks_on_hang:
             env.setdefault("PYTHONFAULTHANDLER", "1")
         log_path = self.log_dir / f"{spec.name}.log"
-        parent = os.getpid()
         with open(log_path, "ab") as log_fh:
-            popen = subprocess.Popen(
-                list(spec.argv),
+            popen = supervised_popen(
+                spec.argv,
                 stdin=subprocess.DEVNULL,
                 stdout=log_fh,
                 stderr=subprocess.STDOUT,
                 env=env,
                 cwd=spec.cwd,
-                process_group=0,
-                preexec_fn=lambda: _child_setup(parent),
-                close_fds=True,
             )
         child = Child(spec, popen, log_path)
         with self._lock:

@@ -25,6 +25,7 @@ from companion.config import drone_config, write_config
 from companion.daemon import Daemon
 from companion.errors import DaemonError, VehicleNotFoundError
 from companion.flightlog import read_flightlog
+from sitl_harness.fullstack.processes import supervised_popen
 from tests.conftest import free_port
 from tests.conftest import until as shared_until
 
@@ -73,7 +74,7 @@ class Procs:
         self.output: dict[int, Output] = {}
 
     def start(self, args: list[str], ready: str | None, timeout_s: float = 30.0):
-        proc = subprocess.Popen(
+        proc = supervised_popen(
             [sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             text=True, env=ENV, cwd=REPO, start_new_session=True,
         )  # fmt: skip

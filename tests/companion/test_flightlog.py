@@ -14,6 +14,7 @@ import pytest
 from mcap.reader import make_reader
 
 from companion.flightlog import TOPICS, FlightLog, FlightLogError, read_flightlog
+from sitl_harness.fullstack.processes import supervised_popen
 
 REPO = Path(__file__).resolve().parents[2]
 _JSON_TYPES = {
@@ -197,7 +198,7 @@ _WRITER = textwrap.dedent(
 def test_sigkill_loses_at_most_the_flush_interval(tmp_path):
     path = tmp_path / "k.mcap"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen(
+    proc = supervised_popen(
         [sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE, text=True, env=env
     )
     try:

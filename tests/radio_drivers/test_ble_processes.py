@@ -16,6 +16,7 @@ pytest.importorskip("bumble")
 
 from radio_drivers.ble import BleDriver  # noqa: E402
 from radio_drivers.registry import open_radio  # noqa: E402
+from sitl_harness.fullstack.processes import supervised_popen  # noqa: E402
 from tests.conftest import free_port, wait_until  # noqa: E402
 from tests.radio_drivers.test_ble import WAIT_S, heard  # noqa: E402
 
@@ -47,7 +48,7 @@ def _wait_listening(proc: subprocess.Popen, ports: list[int], timeout_s: float =
 def controllers(argv_head: list[str], ports: list[int]):
     """Run a controllers process on tcp-server transports; always killed afterwards."""
     names = [f"tcp-server:127.0.0.1:{p}" for p in ports]
-    proc = subprocess.Popen(
+    proc = supervised_popen(
         [sys.executable, *argv_head, *names],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,

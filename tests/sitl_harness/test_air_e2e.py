@@ -29,6 +29,7 @@ from sitl_harness.channel import (
     log_distance_rssi_dbm,
     relative_geometry,
 )
+from sitl_harness.fullstack.processes import supervised_popen
 from sitl_harness.truth import TruthPose, truth_key
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -45,7 +46,7 @@ class NodeProcess:
     def __init__(self, spec: str, peers: str) -> None:
         argv = [sys.executable, "-m", "tests.radio_drivers.zenoh_node", "--spec", spec]
         argv += ["--peers", peers, "--count", str(COUNT), "--rate-hz", "500", "--idle-s", "4"]
-        self.proc = subprocess.Popen(
+        self.proc = supervised_popen(
             argv,
             cwd=ROOT,
             stdin=subprocess.PIPE,

@@ -17,6 +17,7 @@ import pytest
 
 from companion.autopilot.errors import LinkLostError
 from companion.autopilot.mavlink import MavlinkAutopilot
+from sitl_harness.fullstack.processes import supervised_popen
 from swarmlink.cli import main as swarmlink_main
 from tests.companion.autopilot.vehicle_process import ROOT, running_vehicle
 from tests.conftest import free_port, until
@@ -40,10 +41,12 @@ def command(cmd, *p, result=0):
             assert ack.result == result, (cmd, ack.result)
             return
     raise SystemExit(f"no COMMAND_ACK for {cmd}")
+def requested(name):  # a late ACK of an earlier 512 can end `command` before the message came
+    return m.messages.get(name) or m.recv_match(type=name, blocking=True, timeout=10)
 command(512, 148)                                # REQUEST_MESSAGE AUTOPILOT_VERSION
-assert m.messages["AUTOPILOT_VERSION"].capabilities & 8192  # MAVLINK2
+assert requested("AUTOPILOT_VERSION").capabilities & 8192  # MAVLINK2
 command(512, 242)                                # REQUEST_MESSAGE HOME_POSITION
-home = m.messages["HOME_POSITION"]
+home = requested("HOME_POSITION")
 assert (round(home.x, 3), round(home.y, 3)) == (2.0, 3.0) and abs(home.latitude - 52e7) < 1e3
 command(511, 32, 50000)                          # LOCAL_POSITION_NED at 20 Hz
 command(511, 12345, 50000, result=3)             # no such message: UNSUPPORTED
@@ -64,7 +67,7 @@ while True:                                      # 1 m/s north, heading 0, at 10
 async def test_pymavlink_client_flies_ardupilot_vehicle_which_stops_3s_after_client_dies() -> None:
     port = free_port(UDP)
     with running_vehicle("ardupilot", f"udpin:127.0.0.1:{port}", 1, "--home", "2,3") as vehicle:
-        client = subprocess.Popen(
+        client = supervised_popen(
             [sys.executable, "-c", PYMAVLINK_CLIENT, f"udpout:127.0.0.1:{port}"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip

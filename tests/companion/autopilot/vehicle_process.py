@@ -14,6 +14,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sitl_harness.fullstack.processes import supervised_popen
+
 ROOT = Path(__file__).resolve().parents[3]
 
 
@@ -67,7 +69,7 @@ def running_vehicle(
     argv = [sys.executable, "-m", "swarmlink", "vehicle", "--flavour", flavour,
             "--mavlink", mavlink, "--id", str(node_id), *extra]  # fmt: skip
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    popen = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+    popen = supervised_popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True)  # fmt: skip
     proc = VehicleProcess(popen)
 

@@ -18,12 +18,13 @@ from radio_drivers import open_radio
 from radio_drivers.zenoh import session_config
 from sitl_harness.air import AirConfig, AirNode
 from sitl_harness.channel import ChannelParams
+from sitl_harness.fullstack.processes import supervised_popen
 
 KEY = bytes(range(100, 132))
 
 
 def swarmlink(*args: str, **kw) -> subprocess.Popen[str]:
-    return subprocess.Popen(
+    return supervised_popen(
         [sys.executable, "-m", "swarmlink", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

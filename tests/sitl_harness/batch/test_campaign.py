@@ -2,7 +2,6 @@ import contextlib
 import json
 import signal
 import sqlite3
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -13,6 +12,7 @@ from sitl_harness.batch.campaign import Progress, run_campaign
 from sitl_harness.batch.campaign_file import load_campaign, run_seed
 from sitl_harness.batch.report import summarise, z_test
 from sitl_harness.errors import CampaignConfigError
+from sitl_harness.fullstack.processes import supervised_popen
 from swarmlink.cli import main
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -225,7 +225,7 @@ def test_resume_after_kill_finishes_only_what_is_missing(tmp_path):
         "2",
     ]
     log = (tmp_path / "campaign.log").open("wb")
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=log)
+    proc = supervised_popen(cmd, cwd=ROOT, stdout=log, stderr=log)
     workers = []
     try:
         deadline = time.monotonic() + 90

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from companion.flightlog import read_flightlog
-from sitl_harness.fullstack.processes import pid_alive
+from sitl_harness.fullstack.processes import pid_alive, supervised_popen
 from sitl_harness.fullstack.swarm import Scenario, SwarmRun, load_run_arrays, load_scenario, run_sim
 from sitl_harness.fullstack.truthlog import read_truth
 from sitl_harness.metrics import estimate_errors
@@ -210,7 +210,7 @@ def test_crashed_child_is_reported_and_run_still_written(tmp_path):
 
 def test_ctrl_c_leaves_no_child_and_writes_outputs(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen(
+    proc = supervised_popen(
         [sys.executable, "-m", "swarmlink", "sim", "--drones", "2", "--duration", "120",
          "--out", str(out), "--live", "plain", "--seed", "4"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
