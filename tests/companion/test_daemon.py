@@ -25,7 +25,9 @@ from companion.config import drone_config, write_config
 from companion.daemon import Daemon
 from companion.errors import DaemonError, VehicleNotFoundError
 from companion.flightlog import read_flightlog
+from sitl_harness.fullstack.processes import supervised_popen
 from tests.conftest import free_port
+from tests.conftest import until as shared_until
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
@@ -72,7 +74,7 @@ class Procs:
         self.output: dict[int, Output] = {}
 
     def start(self, args: list[str], ready: str | None, timeout_s: float = 30.0):
-        proc = subprocess.Popen(
+        proc = supervised_popen(
             [sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             text=True, env=ENV, cwd=REPO, start_new_session=True,
         )  # fmt: skip
@@ -240,12 +242,8 @@ async def test_link_loss_is_noticed_logged_and_survived(tmp_path, procs):
     run = asyncio.create_task(daemon.run())
 
     async def until(cond, what: str, timeout_s: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not cond():
-            if run.done():
-                run.result()
-            assert time.monotonic() < deadline, f"timed out waiting for {what}: {daemon.stats}"
-            await asyncio.sleep(0.05)
+        alive = lambda: run.result() if run.done() else None  # noqa: E731 (raises if it failed)
+        await shared_until(cond, timeout_s, what, alive=alive, detail=lambda: daemon.stats)
 
     try:
         await until(lambda: daemon.stats.setpoints >= 10, "setpoints")

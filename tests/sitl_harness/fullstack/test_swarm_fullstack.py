@@ -24,7 +24,7 @@ import pytest
 
 from companion.flightlog import read_flightlog
 from sitl_harness.fullstack.outputs import load_run_arrays
-from sitl_harness.fullstack.processes import pid_alive
+from sitl_harness.fullstack.processes import pid_alive, supervised_popen
 from sitl_harness.fullstack.run import SwarmRun, run_sim
 from sitl_harness.fullstack.scenario import Scenario, load_scenario
 from sitl_harness.fullstack.truthlog import read_truth
@@ -212,7 +212,7 @@ def test_crashed_child_is_reported_and_run_still_written(tmp_path):
 
 def test_ctrl_c_leaves_no_child_and_writes_outputs(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen(
+    proc = supervised_popen(
         [sys.executable, "-m", "swarmlink", "sim", "--drones", "2", "--duration", "120",
          "--out", str(out), "--live", "plain", "--seed", "4"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
