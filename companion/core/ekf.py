@@ -39,8 +39,15 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from companion.core import compiled
 from companion.core.frames import rotate, wrap_angle
-from companion.core.models import MeasurementModel, OwnStateModel, ProcessModel
+from companion.core.models import (
+    MeasurementModel,
+    OwnStateModel,
+    ProcessModel,
+    RssiModel,
+    UwbRangeModel,
+)
 from companion.core.state import (
     M_PSI_I,
     M_PSI_J,
@@ -267,15 +274,62 @@ def _predict_update(
             mask = (mask if mask.shape == batch else np.broadcast_to(mask, batch)).reshape(n)
         flat.append((model, z.reshape(n, -1), mask, obs.gate_chi2))
     n_gated = np.zeros(n, dtype=np.int64)
-    q = _noise_var(process)[:, None]
     x_new = np.empty((n, N_STATE))
     P_new = np.empty((n, N_STATE, N_STATE))
+    if compiled.enabled():
+        enc = encode(flat, n)
+        if enc is not None:
+            from companion.core.compiled import ekf_kernels as kern
+
+            kern.step_bank(
+                np.ascontiguousarray(xf), np.ascontiguousarray(Pf),
+                _EMPTY if dt is None else np.ascontiguousarray(dt), dt is not None,
+                _noise_var(process), *enc, x_new, P_new, n_gated,
+            )  # fmt: skip
+            return UpdateResult(
+                x_new.reshape(x.shape), P_new.reshape(P.shape), n_gated.reshape(batch)
+            )
+    q = _noise_var(process)[:, None]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         for start in range(0, n, CHUNK):
             sl = slice(start, start + CHUNK)
             dt_sl = None if dt is None else dt[sl]
             _chunk(xf[sl], Pf[sl], flat, sl, dt_sl, q, n_gated[sl], x_new[sl], P_new[sl])
     return UpdateResult(x_new.reshape(x.shape), P_new.reshape(P.shape), n_gated.reshape(batch))
+
+
+_EMPTY = np.empty(0)
+#: observation kinds the compiled kernels know (exact types: a subclass may change the maths)
+_KINDS = {OwnStateModel: 0, RssiModel: 1, UwbRangeModel: 2}
+
+
+def encode(flat: list, n: int) -> tuple[NDArray, ...] | None:
+    """The observations as the compiled kernels take them, or None if one is of a kind they do
+    not know (the numpy path then runs): kinds `(o,)`, z padded `(o, n, 8)`, masks `(o, n)`,
+    gates `(o,)` (inf: none), RSSI (Pn, gamma) `(o, 2)`, noise variances `(o, 8)`.
+    """
+    n_obs = len(flat)
+    kinds = np.empty(n_obs, dtype=np.int64)
+    zs = np.zeros((n_obs, n, N_OWN_MEAS))
+    masks = np.ones((n_obs, n), dtype=bool)
+    gates = np.full(n_obs, np.inf)
+    pars = np.zeros((n_obs, 2))
+    rvars = np.zeros((n_obs, N_OWN_MEAS))
+    for o, (model, z, mask, gate) in enumerate(flat):
+        kind = _KINDS.get(type(model))
+        if kind is None:
+            return None
+        kinds[o] = kind
+        zs[o, :, : z.shape[1]] = z
+        if mask is not None:
+            masks[o] = mask
+        if gate is not None:
+            gates[o] = gate
+        if kind == 1:
+            pars[o] = model.pn_dbm, model.gamma
+        var = _noise_var(model)
+        rvars[o, : var.size] = var
+    return kinds, zs, masks, gates, pars, rvars
 
 
 def _chunk(
@@ -504,6 +558,24 @@ def log_likelihood(x: ArrayLike, P: ArrayLike, obs: Observation) -> NDArray[np.f
     x = np.asarray(x, dtype=float)
     P = np.asarray(P, dtype=float)
     model = obs.model
+    kind = _KINDS.get(type(model), 0)
+    if kind and compiled.enabled() and x.shape[-1:] == (N_STATE,):
+        from companion.core.compiled import ekf_kernels as kern
+
+        batch = x.shape[:-1]
+        n = math.prod(batch)
+        z = np.broadcast_to(np.asarray(obs.z, dtype=float), batch + (1,)).reshape(n)
+        valid = np.ones(n, dtype=bool) if obs.valid is None else obs.valid
+        valid = np.broadcast_to(np.asarray(valid, dtype=bool), batch).reshape(n)
+        pn, gamma = (model.pn_dbm, model.gamma) if kind == 1 else (0.0, 0.0)
+        out = np.empty(n)
+        kern.loglik_bank(
+            np.ascontiguousarray(x.reshape(n, N_STATE)),
+            np.ascontiguousarray(P.reshape(n, N_STATE, N_STATE)),
+            kind, pn, gamma, float(_noise_var(model)[0]), np.ascontiguousarray(z),
+            np.ascontiguousarray(valid), out,
+        )  # fmt: skip
+        return out.reshape(batch)
     lin = model.linearise(x)
     H = model.jacobian(x)  # (..., m, 10)
     S = H @ P @ np.swapaxes(H, -1, -2) + np.diag(model.noise_var)
@@ -538,10 +610,18 @@ def health_check(
     n = math.prod(batch)
     xf, Pf = x.reshape(n, N_STATE), P.reshape(n, N_STATE, N_STATE)
     good = np.empty(n, dtype=bool)
-    with np.errstate(invalid="ignore", over="ignore"):
-        for start in range(0, n, CHUNK):  # chunks stay in cache across the passes over P
-            sl = slice(start, start + CHUNK)
-            good[sl] = _healthy(xf[sl], Pf[sl], max_var, sym_rtol)
+    if compiled.enabled():
+        from companion.core.compiled import ekf_kernels as kern
+
+        kern.healthy_bank(
+            np.ascontiguousarray(xf), np.ascontiguousarray(Pf), float(max_var), float(sym_rtol),
+            good,
+        )  # fmt: skip
+    else:
+        with np.errstate(invalid="ignore", over="ignore"):
+            for start in range(0, n, CHUNK):  # chunks stay in cache across the passes over P
+                sl = slice(start, start + CHUNK)
+                good[sl] = _healthy(xf[sl], Pf[sl], max_var, sym_rtol)
     good = good.reshape(batch)
     bad = ~good
     if bad.any():

@@ -1,4 +1,7 @@
-"""The EKF bank: equal to filterpy's EKF, batch-shape agnostic, gate and health check count."""
+"""The EKF bank: equal to filterpy's EKF, batch-shape agnostic, gate and health check count.
+
+Every test runs twice: on the compiled kernels (when numba is there) and on the numpy reference.
+"""
 
 from __future__ import annotations
 
@@ -6,12 +9,24 @@ import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 
-from companion.core import ekf
+from companion.core import compiled, ekf
 from companion.core.frames import rotate, wrap_angle
 from companion.core.models import OwnStateModel, ProcessModel, RssiModel, UwbRangeModel
 from companion.core.state import N_STATE
 
 OWN, RSSI, UWB, PROC = OwnStateModel(), RssiModel(), UwbRangeModel(), ProcessModel()
+
+
+@pytest.fixture(autouse=True, params=["compiled", "numpy"])
+def backend(request):
+    """Run the test on the compiled kernels, then on the numpy reference."""
+    if request.param == "numpy":
+        with compiled.use_numpy():
+            yield request.param
+    else:
+        if not compiled.AVAILABLE:
+            pytest.skip(f"compiled kernels unavailable: {compiled.UNAVAILABLE_REASON}")
+        yield request.param
 
 
 def _random_step_inputs(rng, truth, n):

@@ -1,0 +1,229 @@
+"""numba kernels of the EKF bank: fused predict + sequential update, health check, likelihood.
+
+Same maths as `companion.core.ekf` (the reference), one filter at a time in machine code:
+predict by eq. 4 (F differs from I in rows x, y), then every scalar measurement row in order,
+all linearised at the prior, each applied to the current (x, P) (sequential scalar updates with
+a diagonal R equal the batch update); angle residuals wrapped at the prior, the range rows'
+chi-square gate on the current innovation. Observations arrive encoded by `encode` in
+`companion.core.ekf`: a kind per observation (OWN, RSSI, UWB), measurements padded to 8 columns,
+masks, gates (inf = none), model parameters and noise variances.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from companion.core.models import RANGE_EPS_M
+from companion.core.state import PSI_I, PSI_J, VX_I, VX_JRI, VY_I, VY_JRI, Z_I, Z_J, X, Y
+
+KIND_OWN, KIND_RSSI, KIND_UWB = 0, 1, 2
+_TWO_PI = 2.0 * math.pi
+_LN10 = math.log(10.0)
+_EPS2 = RANGE_EPS_M**2
+_LOG_2PI = math.log(2.0 * math.pi)
+#: the state column of each unit own-state row (rows 2, 3 are the rotated neighbour velocity)
+_OWN_UNIT_COL = np.array([VX_I, VY_I, -1, -1, PSI_J, PSI_I, Z_J, Z_I], dtype=np.int64)
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@njit(**_JIT)
+def predict_one(xp, Pc, dt, q):
+    """In place: [P x] <- F [P x], P <- P F^T, then P += Q (the fused path's order)."""
+    xp[X] += (xp[VX_JRI] - xp[VX_I]) * dt
+    xp[Y] += (xp[VY_JRI] - xp[VY_I]) * dt
+    for b in range(10):
+        Pc[X, b] += (Pc[VX_JRI, b] - Pc[VX_I, b]) * dt
+        Pc[Y, b] += (Pc[VY_JRI, b] - Pc[VY_I, b]) * dt
+    for a in range(10):
+        Pc[a, X] += (Pc[a, VX_JRI] - Pc[a, VX_I]) * dt
+        Pc[a, Y] += (Pc[a, VY_JRI] - Pc[a, VY_I]) * dt
+    for a in range(10):
+        Pc[a, a] += q[a]
+
+
+@njit(**_JIT)
+def _apply_unit(xc, xp, Pc, u, col, e, r, gate):
+    """One unit row (h = e_col): returns 1 if the gate dropped it, else applies it."""
+    for a in range(10):
+        u[a] = Pc[a, col]
+    neg_y = e + (xc[col] - xp[col])
+    s = u[col] + r
+    if gate < math.inf and not (neg_y * neg_y <= gate * s):
+        return 1
+    for a in range(10):
+        k = u[a] / s
+        xc[a] -= k * neg_y
+        for b in range(10):
+            Pc[a, b] -= k * u[b]
+    return 0
+
+
+@njit(**_JIT)
+def _apply_general(xc, xp, Pc, u, c0, c1, c2, c3, h0, h1, h2, h3, e, r, gate):
+    """One row touching four columns with coefficients h0..h3: 1 if gated, else applies it."""
+    for a in range(10):
+        u[a] = h0 * Pc[a, c0] + h1 * Pc[a, c1] + h2 * Pc[a, c2] + h3 * Pc[a, c3]
+    hu = h0 * u[c0] + h1 * u[c1] + h2 * u[c2] + h3 * u[c3]
+    dx = (
+        h0 * (xc[c0] - xp[c0])
+        + h1 * (xc[c1] - xp[c1])
+        + h2 * (xc[c2] - xp[c2])
+        + h3 * (xc[c3] - xp[c3])
+    )
+    neg_y = e + dx
+    s = hu + r
+    if gate < math.inf and not (neg_y * neg_y <= gate * s):
+        return 1
+    for a in range(10):
+        k = u[a] / s
+        xc[a] -= k * neg_y
+        for b in range(10):
+            Pc[a, b] -= k * u[b]
+    return 0
+
+
+@njit(**_JIT)
+def _wrap(e):
+    return e - _TWO_PI * np.rint(e * (1.0 / _TWO_PI))
+
+
+@njit(**_JIT)
+def update_one(xc, xp, Pc, u, i, kinds, zs, masks, gates, pars, rvars):
+    """All observations' rows for filter `i`, linearised at `xp`; returns the rows gated."""
+    n_gated = 0
+    for o in range(kinds.shape[0]):
+        if not masks[o, i]:
+            continue
+        kind = kinds[o]
+        gate = gates[o]
+        if kind == KIND_OWN:
+            ang = xp[PSI_J] - xp[PSI_I]
+            c, s = math.cos(ang), math.sin(ang)
+            vx, vy = xp[VX_JRI], xp[VY_JRI]
+            h_x = c * vx + s * vy
+            h_y = c * vy - s * vx
+            for row in range(8):
+                r = rvars[o, row]
+                if row == 2:
+                    e = h_x - zs[o, i, row]
+                    n_gated += _apply_general(
+                        xc, xp, Pc, u, VX_JRI, VY_JRI, PSI_J, PSI_I, c, s, h_y, -h_y, e, r, gate
+                    )
+                elif row == 3:
+                    e = h_y - zs[o, i, row]
+                    n_gated += _apply_general(
+                        xc, xp, Pc, u, VX_JRI, VY_JRI, PSI_J, PSI_I, -s, c, -h_x, h_x, e, r, gate
+                    )
+                else:
+                    col = _OWN_UNIT_COL[row]
+                    e = xp[col] - zs[o, i, row]
+                    if row == 4 or row == 5:
+                        e = _wrap(e)
+                    n_gated += _apply_unit(xc, xp, Pc, u, col, e, r, gate)
+        else:
+            px, py = xp[X], xp[Y]
+            dz = xp[Z_J] - xp[Z_I]
+            rho2 = px * px + py * py + dz * dz + _EPS2
+            rho = math.sqrt(rho2)
+            if kind == KIND_RSSI:
+                h = pars[o, 0] - 10.0 * pars[o, 1] * math.log10(rho)
+                k = (-10.0 * pars[o, 1] / _LN10) / rho2
+            else:
+                h = rho
+                k = 1.0 / rho
+            kdz = k * dz
+            e = h - zs[o, i, 0]
+            n_gated += _apply_general(
+                xc, xp, Pc, u, X, Y, Z_J, Z_I, k * px, k * py, kdz, -kdz, e, rvars[o, 0], gate
+            )
+    return n_gated
+
+
+@njit(**_JIT)
+def step_bank(x, P, dt, has_dt, q, kinds, zs, masks, gates, pars, rvars, x_out, P_out, n_gated):
+    """Predict (when `has_dt`) and update every filter of a flat bank into the outputs."""
+    xp = np.empty(10)
+    xc = np.empty(10)
+    u = np.empty(10)
+    Pc = np.empty((10, 10))
+    for i in range(x.shape[0]):
+        for a in range(10):
+            xp[a] = x[i, a]
+            for b in range(10):
+                Pc[a, b] = P[i, a, b]
+        if has_dt:
+            predict_one(xp, Pc, dt[i], q)
+        for a in range(10):
+            xc[a] = xp[a]
+        n_gated[i] = update_one(xc, xp, Pc, u, i, kinds, zs, masks, gates, pars, rvars)
+        for a in range(10):
+            x_out[i, a] = xc[a]
+            for b in range(10):
+                P_out[i, a, b] = Pc[a, b]
+
+
+@njit(**_JIT)
+def healthy_one(x, P, max_var, sym_rtol):
+    """`ekf._healthy` for one filter (same operations, so the same verdict to the bit)."""
+    for a in range(10):
+        if not math.isfinite(x[a]):
+            return False
+    dmax = -math.inf
+    sd = np.empty(10)
+    root = math.sqrt(1.0 + sym_rtol)
+    for a in range(10):
+        d = P[a, a]
+        if not (d > 0 and d <= max_var):
+            return False
+        sd[a] = math.sqrt(d) * root
+        if d > dmax:
+            dmax = d
+    asym = 0.0
+    for a in range(10):
+        for b in range(10):
+            if not (abs(P[a, b]) <= sd[a] * sd[b]):
+                return False
+            g = abs(P[a, b] - P[b, a])
+            if not (g <= asym):  # NaN-safe max, as numpy's
+                asym = g
+    return asym <= sym_rtol * dmax
+
+
+@njit(**_JIT)
+def healthy_bank(x, P, max_var, sym_rtol, good):
+    for i in range(x.shape[0]):
+        good[i] = healthy_one(x[i], P[i], max_var, sym_rtol)
+
+
+@njit(**_JIT)
+def range_loglik_one(x, P, kind, pn, gamma, r, z):
+    """ln N(z; h(x), h P h^T + r) of one scalar range row (RSSI or UWB) at (x, P)."""
+    px, py = x[X], x[Y]
+    dz = x[Z_J] - x[Z_I]
+    rho2 = px * px + py * py + dz * dz + _EPS2
+    rho = math.sqrt(rho2)
+    if kind == KIND_RSSI:
+        h = pn - 10.0 * gamma * math.log10(rho)
+        k = (-10.0 * gamma / _LN10) / rho2
+    else:
+        h = rho
+        k = 1.0 / rho
+    g0, g1, g2, g3 = k * px, k * py, k * dz, -k * dz
+    c = (X, Y, Z_J, Z_I)
+    g = (g0, g1, g2, g3)
+    s = r
+    for a in range(4):
+        for b in range(4):
+            s += g[a] * P[c[a], c[b]] * g[b]
+    y = z - h
+    return -0.5 * (y * y / s + math.log(abs(s)) + _LOG_2PI)
+
+
+@njit(**_JIT)
+def loglik_bank(x, P, kind, pn, gamma, r, z, valid, out):
+    for i in range(x.shape[0]):
+        out[i] = range_loglik_one(x[i], P[i], kind, pn, gamma, r, z[i]) if valid[i] else 0.0
