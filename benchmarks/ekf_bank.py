@@ -8,7 +8,9 @@ work on a shared machine inflates it less than wall-clock time; the wall-clock f
 the `wall_*` keys. Also reported: the health check per filter (`health_check_us`), which the
 Brain runs after every update, and `floor_us_per_filter_at_4096`: what the unavoidable pieces of
 the bank's large-N update cost alone (the rank-9 matmul, P in and out of the batch-last layout,
-the sequential row corrections), the floor under `swarmlink_us` at N = 4096.
+the sequential row corrections), the floor under the numpy bank at N = 4096.
+`swarmlink_us` is the bank as the core runs it (the compiled kernels when numba is there, see
+`backend`); `numpy_us` the numpy reference in the same run, `compiled_vs_numpy` their ratio.
 Run: `.venv/bin/python benchmarks/ekf_bank.py`.
 """
 
@@ -25,7 +27,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from companion.core import ekf  # noqa: E402
+from companion.core import compiled, ekf  # noqa: E402
 from companion.core.frames import wrap_angle  # noqa: E402
 from companion.core.models import OwnStateModel, ProcessModel, RssiModel  # noqa: E402
 from companion.core.state import N_STATE  # noqa: E402
@@ -168,13 +170,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timing runs; the best is kept")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
-    keys = ("n_filters", "swarmlink_us", "filterpy_us", "ratio", "health_check_us")
+    keys = ("n_filters", "swarmlink_us", "numpy_us", "compiled_vs_numpy", "filterpy_us", "ratio")
+    keys += ("health_check_us", "numpy_health_check_us")
     out: dict[str, object] = {k: [] for k in keys + ("wall_swarmlink_us", "wall_filterpy_us")}
     fp_ref = None
     for n in N_FILTERS:
         x0, p0, per_step = _inputs(rng, n, args.steps)
         steps = len(per_step) * n
+        _time_bank(x0, p0, per_step[:2], 1)  # compile (or load) the kernels outside the timing
         cpu, wall, health = _time_bank(x0, p0, per_step, args.repeats)
+        with compiled.use_numpy():
+            np_cpu, _, np_health = _time_bank(x0, p0, per_step, args.repeats)
         bank_us, bank_wall_us = cpu / steps * 1e6, wall / steps * 1e6
         fp_us = fp_wall_us = None
         if n <= FILTERPY_MAX_N:
@@ -185,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
             fp_ref = fp_us
         out["n_filters"].append(n)
         out["swarmlink_us"].append(round(bank_us, 3))
+        out["numpy_us"].append(round(np_cpu / steps * 1e6, 3))
+        out["compiled_vs_numpy"].append(round(np_cpu / cpu, 1))
+        out["numpy_health_check_us"].append(round(np_health / steps * 1e6, 3))
         out["filterpy_us"].append(None if fp_us is None else round(fp_us, 2))
         out["ratio"].append(round((fp_us or fp_ref) / bank_us, 1))
         out["health_check_us"].append(round(health / steps * 1e6, 3))
@@ -192,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         out["wall_filterpy_us"].append(None if fp_wall_us is None else round(fp_wall_us, 2))
         print(f"N={n}: {bank_us:.3f} us/filter-step (CPU), filterpy {fp_us}", file=sys.stderr)
     out["floor_us_per_filter_at_4096"] = _floor_us()
+    out["backend"] = "compiled" if compiled.enabled() else "numpy"
     out["clock"] = "process_time (CPU of this process); wall_* are perf_counter"
     out["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))

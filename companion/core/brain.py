@@ -44,7 +44,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from companion.core import ekf
+from companion.core import compiled, ekf
 from companion.core.cones import ConeParams, Cones, expansion_angle_rad
 from companion.core.frames import ne_to_body
 from companion.core.models import Models
@@ -306,8 +306,12 @@ def ingest(
 
     Only the accepted filters are worked: they are gathered into a flat batch, predicted and
     updated there, and scattered back; a filter is initialised only when its slot is new (or
-    the health check resets it).
+    the health check resets it). With the compiled kernels in use the same is done in one call.
     """
+    if compiled.enabled():
+        from companion.core.compiled import brain_glue
+
+        return brain_glue.ingest(params, state, own, rx)
     models = params.models
     shape = state.active.shape
     received = np.broadcast_to(np.asarray(rx.received, dtype=bool), shape)
@@ -484,7 +488,14 @@ def _filter_hypotheses(
 def decide_step(
     params: BrainParams, state: BrainState, t_s: float, own: OwnArrays
 ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
-    """Cones from the (extrapolated) estimates, the room task, the speed clamp."""
+    """Cones from the (extrapolated) estimates, the room task, the speed clamp.
+
+    The paper policy runs on the compiled kernels when they are in use (the same numbers).
+    """
+    if compiled.enabled() and params.task.policy == "paper":
+        from companion.core.compiled import brain_glue
+
+        return brain_glue.decide_step(params, state, t_s, own)
     vx, vy, yaw, height, north, east = _own_arrays(own)
     x = state.x
     age = np.clip(t_s - state.last_rx_s, 0.0, params.silence_timeout_s)

@@ -92,53 +92,64 @@ def _wrap(e):
 
 
 @njit(**_JIT)
+def own_rows(xc, xp, Pc, u, z, rvar, gate):
+    """The 8 own-state rows (eq. 5) of one filter, measurements `z` (8,): rows gated."""
+    n_gated = 0
+    ang = xp[PSI_J] - xp[PSI_I]
+    c, s = math.cos(ang), math.sin(ang)
+    vx, vy = xp[VX_JRI], xp[VY_JRI]
+    h_x = c * vx + s * vy
+    h_y = c * vy - s * vx
+    for row in range(8):
+        r = rvar[row]
+        if row == 2:
+            e = h_x - z[row]
+            n_gated += _apply_general(
+                xc, xp, Pc, u, VX_JRI, VY_JRI, PSI_J, PSI_I, c, s, h_y, -h_y, e, r, gate
+            )
+        elif row == 3:
+            e = h_y - z[row]
+            n_gated += _apply_general(
+                xc, xp, Pc, u, VX_JRI, VY_JRI, PSI_J, PSI_I, -s, c, -h_x, h_x, e, r, gate
+            )
+        else:
+            col = _OWN_UNIT_COL[row]
+            e = xp[col] - z[row]
+            if row == 4 or row == 5:
+                e = _wrap(e)
+            n_gated += _apply_unit(xc, xp, Pc, u, col, e, r, gate)
+    return n_gated
+
+
+@njit(**_JIT)
+def range_row(xc, xp, Pc, u, kind, pn, gamma, r, z, gate):
+    """One RSSI (eq. 3) or UWB range row of one filter: 1 if gated, else applies it."""
+    px, py = xp[X], xp[Y]
+    dz = xp[Z_J] - xp[Z_I]
+    rho2 = px * px + py * py + dz * dz + _EPS2
+    rho = math.sqrt(rho2)
+    if kind == KIND_RSSI:
+        h = pn - 10.0 * gamma * math.log10(rho)
+        k = (-10.0 * gamma / _LN10) / rho2
+    else:
+        h = rho
+        k = 1.0 / rho
+    kdz = k * dz
+    return _apply_general(xc, xp, Pc, u, X, Y, Z_J, Z_I, k * px, k * py, kdz, -kdz, h - z, r, gate)
+
+
+@njit(**_JIT)
 def update_one(xc, xp, Pc, u, i, kinds, zs, masks, gates, pars, rvars):
     """All observations' rows for filter `i`, linearised at `xp`; returns the rows gated."""
     n_gated = 0
     for o in range(kinds.shape[0]):
         if not masks[o, i]:
             continue
-        kind = kinds[o]
-        gate = gates[o]
-        if kind == KIND_OWN:
-            ang = xp[PSI_J] - xp[PSI_I]
-            c, s = math.cos(ang), math.sin(ang)
-            vx, vy = xp[VX_JRI], xp[VY_JRI]
-            h_x = c * vx + s * vy
-            h_y = c * vy - s * vx
-            for row in range(8):
-                r = rvars[o, row]
-                if row == 2:
-                    e = h_x - zs[o, i, row]
-                    n_gated += _apply_general(
-                        xc, xp, Pc, u, VX_JRI, VY_JRI, PSI_J, PSI_I, c, s, h_y, -h_y, e, r, gate
-                    )
-                elif row == 3:
-                    e = h_y - zs[o, i, row]
-                    n_gated += _apply_general(
-                        xc, xp, Pc, u, VX_JRI, VY_JRI, PSI_J, PSI_I, -s, c, -h_x, h_x, e, r, gate
-                    )
-                else:
-                    col = _OWN_UNIT_COL[row]
-                    e = xp[col] - zs[o, i, row]
-                    if row == 4 or row == 5:
-                        e = _wrap(e)
-                    n_gated += _apply_unit(xc, xp, Pc, u, col, e, r, gate)
+        if kinds[o] == KIND_OWN:
+            n_gated += own_rows(xc, xp, Pc, u, zs[o, i], rvars[o], gates[o])
         else:
-            px, py = xp[X], xp[Y]
-            dz = xp[Z_J] - xp[Z_I]
-            rho2 = px * px + py * py + dz * dz + _EPS2
-            rho = math.sqrt(rho2)
-            if kind == KIND_RSSI:
-                h = pars[o, 0] - 10.0 * pars[o, 1] * math.log10(rho)
-                k = (-10.0 * pars[o, 1] / _LN10) / rho2
-            else:
-                h = rho
-                k = 1.0 / rho
-            kdz = k * dz
-            e = h - zs[o, i, 0]
-            n_gated += _apply_general(
-                xc, xp, Pc, u, X, Y, Z_J, Z_I, k * px, k * py, kdz, -kdz, e, rvars[o, 0], gate
+            n_gated += range_row(
+                xc, xp, Pc, u, kinds[o], pars[o, 0], pars[o, 1], rvars[o, 0], zs[o, i, 0], gates[o]
             )
     return n_gated
 

@@ -26,3 +26,18 @@ def run() -> None:
     ekf.health_check(x, P, x, P)
     ekf.log_likelihood(x, P, obs[1])
     ekf.log_likelihood(x, P, obs[2])
+    run_brain()
+
+
+def run_brain() -> None:
+    """One Brain step of each kind the daemon and simulator use (K = 1 and K > 1, RSSI and
+    UWB, a new and a known neighbour)."""
+    from companion.core.brain import Brain, BrainParams
+    from companion.core.types import NeighbourMessage, OwnState, Reception
+
+    for k in (1, 2):
+        brain = Brain(BrainParams(hypotheses=k), own_id=0)
+        own = OwnState(0.0, 0.1, 0.0, 0.0, 1.0, 1.0, 1.0)
+        for t in (0.0, 0.2):
+            msg = NeighbourMessage(1, int(t * 10) + 1, 0.0, 0.1, 0.5, 1.0)
+            brain.step(t, own, [Reception(msg, t, rssi_dbm=-65.0, range_m=1.5)])

@@ -1,0 +1,196 @@
+"""The Brain's compiled path: `brain.ingest` and `brain.decide_step` (paper policy) on the kernels
+of `brain_kernels`, with the same inputs and outputs as the numpy reference in `brain`."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.core.compiled import brain_kernels as bk
+
+
+class _Consts(NamedTuple):
+    ingest_pars: NDArray[np.float64]
+    own_var: NDArray[np.float64]
+    q: NDArray[np.float64]
+    centre: NDArray[np.float64]
+    turns: NDArray[np.float64]
+    decide_pars: NDArray[np.float64]
+    verts: NDArray[np.float64]
+    inward: NDArray[np.float64]
+    sched: NDArray[np.float64]
+    turn_c: NDArray[np.float64]
+    turn_s: NDArray[np.float64]
+
+
+_CONSTS: dict[int, tuple[object, _Consts]] = {}
+
+
+def _consts(params) -> _Consts:
+    """The kernels' constant arrays for one (frozen) BrainParams, built once."""
+    hit = _CONSTS.get(id(params))
+    if hit is not None and hit[0] is params:
+        return hit[1]
+    m, cp, task = params.models, params.cones, params.task
+    K = params.hypotheses
+    ingest_pars = np.array(
+        [
+            params.silence_timeout_s,
+            math.nan if params.init_distance_m is None else params.init_distance_m,
+            params.init_position_sd_m**2,
+            task.arena.side_m * math.sqrt(2.0),
+            math.inf if params.gate_chi2 is None else params.gate_chi2,
+            params.hypothesis_memory_s,
+            m.rssi.pn_dbm,
+            m.rssi.gamma,
+            float(m.rssi.noise_var[0]),
+            float(m.uwb.noise_var[0]),
+        ]
+    )
+    decide_pars = np.array(
+        [
+            params.silence_timeout_s,
+            cp.radius_m,
+            params.epsilon_alpha_m,
+            cp.kappa_alpha,
+            1.0 if task.avoidance else 0.0,
+            task.v_nominal_mps,
+            task.d_safe_m,
+            params.max_command_speed_mps,
+            cp.max_escape_speed_mps,
+        ]
+    )
+    angles = math.radians(cp.step_deg) * np.arange(cp.n_headings)
+    verts, inward = task.arena._edges
+    consts = _Consts(
+        ingest_pars,
+        np.array(m.own.noise_var, dtype=float),
+        np.array(m.process.noise_var, dtype=float),
+        np.array(task.arena.centre_ne_m, dtype=float),
+        2.0 * np.pi * np.arange(K) / K if K > 1 else np.zeros(1),
+        decide_pars,
+        np.ascontiguousarray(verts, dtype=float),
+        np.ascontiguousarray(inward, dtype=float),
+        np.array(cp.escape_speeds_mps, dtype=float),
+        np.cos(angles),
+        np.sin(angles),
+    )
+    if len(_CONSTS) > 64:
+        _CONSTS.clear()
+    _CONSTS[id(params)] = (params, consts)
+    return consts
+
+
+def _flat(a, shape: tuple[int, ...], dtype=np.float64) -> NDArray:
+    """`a` as a contiguous flat array of `shape` (broadcast when needed)."""
+    a = np.asarray(a, dtype=dtype)
+    if a.shape != shape:
+        a = np.broadcast_to(a, shape)
+    return np.ascontiguousarray(a).reshape(-1)
+
+
+_NO_H = np.empty((0, 1, 10))
+_NO_HP = np.empty((0, 1, 10, 10))
+_NO_HLL = np.empty((0, 1))
+
+
+def ingest(params, state, own, rx):
+    """`brain.ingest` on the kernels (see there): the new state and the per-slot info."""
+    c = _consts(params)
+    shape = state.active.shape
+    batch = shape[:-1]
+    n = state.active.size
+    K = params.hypotheses
+    x = state.x.reshape(n, 10).copy()
+    P = state.P.reshape(n, 10, 10).copy()
+    active = state.active.reshape(n).copy()
+    last_rx = state.last_rx_s.reshape(n).copy()
+    last_seq = state.last_seq.reshape(n).copy()
+    direction = np.ascontiguousarray(state.direction_ne, dtype=float).reshape(-1, 2)
+    if K > 1:
+        hx = state.hx.reshape(n, K, 10).copy()
+        hP = state.hP.reshape(n, K, 10, 10).copy()
+        hll = state.hll.reshape(n, K).copy()
+    else:
+        hx, hP, hll = _NO_H, _NO_HP, _NO_HLL
+    accepted = np.empty(n, dtype=bool)
+    ignored = np.empty(n, dtype=bool)
+    created = np.empty(n, dtype=bool)
+    n_gated = np.empty(n, dtype=np.int64)
+    reset = np.empty(n, dtype=bool)
+    bk.ingest(
+        c.ingest_pars, c.own_var, c.q, c.centre, K, params.init_guess == "one_metre", c.turns,
+        x, P, active, last_rx, last_seq, direction, hx, hP, hll,
+        *(_flat(a, batch) for a in own),
+        _flat(rx.received, shape, bool), _flat(rx.seq, shape, np.int64),
+        *(_flat(a, shape) for a in rx[2:]),
+        accepted, ignored, created, n_gated, reset,
+    )  # fmt: skip
+    info = {
+        "accepted": accepted.reshape(shape),
+        "ignored": ignored.reshape(shape),
+        "created": created.reshape(shape),
+        "n_gated": n_gated.reshape(shape),
+        "reset": reset.reshape(shape),
+    }
+    if not accepted.any():
+        return state, info
+    new = state._replace(
+        x=x.reshape(state.x.shape),
+        P=P.reshape(state.P.shape),
+        active=active.reshape(shape),
+        last_rx_s=last_rx.reshape(shape),
+        last_seq=last_seq.reshape(shape),
+    )
+    if K > 1:
+        new = new._replace(
+            hx=hx.reshape(state.hx.shape),
+            hP=hP.reshape(state.hP.shape),
+            hll=hll.reshape(state.hll.shape),
+        )
+    return new, info
+
+
+def decide_step(params, state, t_s, own):
+    """`brain.decide_step` for the paper policy on the kernels (see there)."""
+    c = _consts(params)
+    shape = state.active.shape
+    batch = shape[:-1]
+    n = state.active.size
+    d = max(1, math.prod(batch))
+    cmd = np.empty((d, 2))
+    rule = np.empty(d, dtype=np.int8)
+    new_dir = np.empty((d, 2))
+    n_rej = np.empty(d, dtype=np.int64)
+    wall_d = np.empty(d)
+    in_cones = np.empty(d, dtype=bool)
+    rel_pos = np.empty((n, 2))
+    rng = np.empty(n)
+    axis = np.empty(n)
+    alpha = np.empty(n)
+    direction = np.broadcast_to(np.asarray(state.direction_ne, dtype=float), (*batch, 2))
+    vx, vy, yaw, _, north, east = own
+    bk.decide_paper(
+        c.decide_pars, c.verts, c.inward, c.centre, c.sched, c.turn_c, c.turn_s, float(t_s),
+        np.ascontiguousarray(state.x).reshape(n, 10), state.active.reshape(n),
+        np.ascontiguousarray(state.last_rx_s).reshape(n),
+        np.ascontiguousarray(direction).reshape(d, 2),
+        *(_flat(a, batch) for a in (vx, vy, yaw, north, east)),
+        cmd, rule, new_dir, n_rej, wall_d, in_cones, rel_pos, rng, axis, alpha,
+    )  # fmt: skip
+    x = state.x
+    info = {
+        "rel_pos_body_m": rel_pos.reshape(*shape, 2),
+        "rel_vel_body_mps": x[..., 4:6],
+        "range_m": rng.reshape(shape),
+        "bearing_rad": axis.reshape(shape),
+        "cone_alpha_rad": alpha.reshape(shape),
+        "n_rejected": n_rej.reshape(batch),
+        "wall_distance_m": wall_d.reshape(batch),
+        "velocity_in_cones": in_cones.reshape(batch),
+    }
+    new = state._replace(direction_ne=new_dir.reshape(*batch, 2))
+    return new, cmd.reshape(*batch, 2), rule.reshape(batch), info

@@ -1,0 +1,201 @@
+"""The Brain on the compiled kernels equals the Brain on the numpy reference, step by step.
+
+Seeded random encounters of one drone with several neighbours (RSSI, UWB, both, neither; new
+neighbours, duplicates, older and wrapped sequence numbers, silences long enough to free a
+slot, gated outliers, a neighbour on top of the drone, walls nearby) are flown on the compiled
+path; at every step the numpy Brain takes the same step from the same state, and the command, rule,
+rejections, filter states and slot bookkeeping must agree (1e-9 on floats, 1e-9 relative on the
+hypotheses' accumulated log-likelihoods, exactly on the rest), for one filter per neighbour and
+for K hypotheses, and for the batched kernel as the simulator drives it. Flown independently
+the two paths drift apart by rounding only (checked at 1e-6 over a whole paper encounter).
+
+With K hypotheses the scores of a new slot tie (a range does not tell the turned guesses
+apart; nor, later, mirror images), so which of the tied hypotheses is the estimate is decided
+by rounding on either path: there the test checks that both picks are tied maxima (within 1e-9
+relative) and that every hypothesis' filter and score agree, and skips the command of that step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.core import compiled
+from companion.core.brain import BatchBrain, Brain, BrainParams, OwnArrays, ReceptionArrays
+from companion.core.task import Arena, TaskParams
+from companion.core.types import NeighbourMessage, OwnState, Reception
+
+pytestmark = pytest.mark.skipif(
+    not compiled.AVAILABLE, reason=f"compiled kernels unavailable: {compiled.UNAVAILABLE_REASON}"
+)
+BASE = BrainParams(task=TaskParams(arena=Arena.square(4.0)))
+VARIANTS = {
+    "paper": BASE,
+    "hypotheses": replace(BASE, hypotheses=8),
+    "gate_uwb_init": replace(BASE, gate_chi2=6.6, init_distance_m=1.5, hypotheses=3),
+    "one_metre": replace(BASE, init_guess="one_metre", hypotheses=4),
+}
+
+
+def _encounter(seed: int, steps: int = 120, n_nb: int = 5):
+    """Per step: time, own state and receptions (a mix of every case the Brain handles)."""
+    rng = np.random.default_rng(seed)
+    seq = {j: int(rng.integers(0, 2**32)) for j in range(1, n_nb + 1)}
+    out = []
+    for k in range(steps):
+        t = 0.2 * k
+        pos = rng.uniform(-0.2, 4.2, 2)  # sometimes outside the arena, often near a wall
+        own = OwnState(t, *rng.normal(0, 0.4, 2), rng.uniform(-4, 4), 1.0, *pos)
+        recs = []
+        for j in seq:
+            if 40 <= k < 55 and j == 1:  # a silence: slot 1 is freed and later reused
+                continue
+            if rng.random() < 0.15:
+                continue
+            seq[j] = (seq[j] + int(rng.integers(1, 3))) % 2**32
+            s = seq[j] if rng.random() > 0.1 else (seq[j] - 3) % 2**32  # some older ones
+            d = rng.uniform(0.05, 3.0)
+            rssi = -63 - 20 * np.log10(d) + rng.normal(0, 5)
+            if rng.random() < 0.05:
+                rssi += 40.0  # an outlier for the gate
+            kind = rng.integers(0, 4)
+            msg = NeighbourMessage(j, s, *rng.normal(0, 0.5, 2), rng.uniform(-4, 4), 1.0)
+            t_rx = t - rng.uniform(0, 0.05)
+            recs.append(
+                Reception(
+                    msg,
+                    t_rx,
+                    rssi_dbm=float(rssi) if kind in (0, 2) else None,
+                    range_m=float(d + rng.normal(0, 0.1)) if kind in (1, 2) else None,
+                )
+            )
+            if rng.random() < 0.1:
+                recs.append(recs[-1])  # a duplicate
+        out.append((t, own, recs))
+    return out
+
+
+def _compare_states(a, b):
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        if x is None:
+            assert y is None or name in ("x", "P"), name
+        elif x.dtype.kind == "f":
+            # the hypotheses' scores add log-likelihoods that reach -1e3: compared relatively
+            rtol = 1e-9 if name == "hll" else 0.0
+            np.testing.assert_allclose(x, y, rtol=rtol, atol=1e-9, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_single_brain_compiled_equals_numpy(variant, seed):
+    params = VARIANTS[variant]
+    fast, ref = Brain(params, 0), Brain(params, 0)
+    rules = set()
+    n_ties = n_compared = 0
+    for t, own, recs in _encounter(seed):
+        ref.state, ref._slot_of = fast.state, dict(fast._slot_of)  # the same step, same state
+        cmd, diag = fast.step(t, own, recs)
+        with compiled.use_numpy():
+            cmd_ref, diag_ref = ref.step(t, own, recs)
+        if params.hypotheses > 1:
+            _compare_states(fast.state._replace(x=None, P=None), ref.state._replace(x=None, P=None))
+            if _tied_picks(fast.state, ref.state):
+                n_ties += 1
+                continue
+        n_compared += 1
+        assert cmd.rule == cmd_ref.rule
+        np.testing.assert_allclose(
+            [cmd.vx_body_mps, cmd.vy_body_mps],
+            [cmd_ref.vx_body_mps, cmd_ref.vy_body_mps],
+            rtol=0,
+            atol=1e-9,
+        )
+        for f in ("n_rejected", "n_accepted", "n_ignored", "n_gated", "n_reset", "created"):
+            assert getattr(diag, f) == getattr(diag_ref, f), f
+        assert diag.freed == diag_ref.freed
+        assert diag.velocity_in_cones == diag_ref.velocity_in_cones
+        assert diag.wall_distance_m == pytest.approx(diag_ref.wall_distance_m, abs=1e-12)
+        for nb, nb_ref in zip(diag.neighbours, diag_ref.neighbours, strict=True):
+            assert (nb.sender_id, nb.slot) == (nb_ref.sender_id, nb_ref.slot)
+            for f in ("range_m", "bearing_rad", "cone_alpha_rad", "last_rx_s"):
+                assert getattr(nb, f) == pytest.approx(getattr(nb_ref, f), abs=1e-9), f
+        _compare_states(fast.state, ref.state)
+        rules.add(cmd.rule)
+    assert len(rules) >= 3  # the encounter exercised several rules, not one
+    assert n_compared > 3 * n_ties
+
+
+def _pick(state, s: int) -> int:
+    """Which hypothesis of slot `s` is the estimate."""
+    return int(np.flatnonzero((state.hx[s] == state.x[s]).all(-1))[0])
+
+
+def _tied_picks(fast, ref) -> bool:
+    """Did the two paths pick different hypotheses anywhere? Only allowed between tied maxima."""
+    differ = False
+    for s in np.flatnonzero(fast.active):
+        a, b = _pick(fast, s), _pick(ref, s)
+        if a != b:
+            top = ref.hll[s].max()
+            assert ref.hll[s, a] == pytest.approx(top, rel=1e-9, abs=1e-9)
+            assert ref.hll[s, b] == pytest.approx(top, rel=1e-9, abs=1e-9)
+            differ = True
+    return differ
+
+
+def test_independent_paper_runs_agree_to_rounding():
+    fast, ref = Brain(BASE, 0), Brain(BASE, 0)
+    worst = 0.0
+    for t, own, recs in _encounter(11):
+        cmd, _ = fast.step(t, own, recs)
+        with compiled.use_numpy():
+            cmd_ref, _ = ref.step(t, own, recs)
+        assert cmd.rule == cmd_ref.rule
+        worst = max(worst, abs(cmd.vx_body_mps - cmd_ref.vx_body_mps))
+        worst = max(worst, float(np.abs(fast.state.x - ref.state.x).max()))
+    assert worst < 1e-6
+
+
+@pytest.mark.parametrize("gate", [None, 6.6])
+def test_batched_brain_compiled_equals_numpy(gate):
+    params = replace(BASE, gate_chi2=gate)  # one filter per neighbour: no ties to break
+    rng = np.random.default_rng(8)
+    r, n = 6, 4
+    fast, ref = BatchBrain(params, (r, n), n), BatchBrain(params, (r, n), n)
+    for k in range(60):
+        pos = rng.uniform(0.0, 4.0, (r, n, 2))
+        own = OwnArrays(
+            *rng.normal(0, 0.4, (2, r, n)), rng.uniform(-3, 3, (r, n)), np.ones((r, n)),
+            pos[..., 0], pos[..., 1],
+        )  # fmt: skip
+        d = np.maximum(np.linalg.norm(pos[:, None] - pos[:, :, None], axis=-1), 0.05)
+        heard = ~np.eye(n, dtype=bool) & (rng.random((r, n, n)) < 0.8)
+        rx = ReceptionArrays(
+            heard, np.full((r, n, n), k + 1), *rng.normal(0, 0.4, (2, r, n, n)),
+            rng.uniform(-3, 3, (r, n, n)), np.ones((r, n, n)), np.full((r, n, n), 0.2 * k),
+            -63.0 - 20 * np.log10(d) + rng.normal(0, 5, (r, n, n)),
+            np.where(rng.random((r, n, n)) < 0.3, d, np.nan),
+        )  # fmt: skip
+        ref.state = fast.state
+        out = fast.step(0.2 * k, own, rx)
+        with compiled.use_numpy():
+            out_ref = ref.step(0.2 * k, own, rx)
+        np.testing.assert_array_equal(out.rule, out_ref.rule)
+        np.testing.assert_allclose(out.command_body_mps, out_ref.command_body_mps, atol=1e-9)
+        for name, a, b in zip(
+            *(out.diagnostics._fields, out.diagnostics, out_ref.diagnostics), strict=True
+        ):
+            a, b = np.asarray(a), np.asarray(b)
+            if a.dtype.kind == "f":
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-9, err_msg=name)
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=name)
+        _compare_states(fast.state, ref.state)
+        if k == 30:  # drop finished runs, as the simulator does
+            fast.select([0, 2, 3, 5])
+            ref.select([0, 2, 3, 5])
+            r = 4
