@@ -6,6 +6,12 @@ Inputs are a seeded, realistic mix: every neighbour heard each step with RSSI, e
 each other so that the escape search runs for many drones. Output keys: `single_us_per_drone`,
 `batched_us_per_drone` (per batch size), `speedup` (single / batched, per batch size), `policy`,
 and `hypotheses`: the same with K position hypotheses per neighbour, as ratios to one filter.
+`daemon_form`: one `Brain` (the daemon's form) hearing `--neighbours` neighbours every step
+with RSSI, K = 1 and K = `--hypotheses`, in CPU us per step, on the core's default path
+(compiled kernels when numba is there: `backend`) and on the numpy reference in the same run
+(`numpy_us`, `compiled_vs_numpy`). `calibration_loop_ms` is the CPU time of a fixed pure-Python
+loop (10^6 additions; ~40-50 ms on an idle core of this class): divide by it to compare runs
+on machines that are busy to different degrees; `load_average_1min` says how busy this one was.
 
 Usage: `.venv/bin/python benchmarks/brain_step.py [--policy paper|combined] [--hypotheses K]`
 """
@@ -14,11 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from dataclasses import replace
 
 import numpy as np
 
+from companion.core import compiled
 from companion.core.brain import BatchBrain, Brain, BrainParams, OwnArrays, ReceptionArrays
 from companion.core.task import Arena, TaskParams
 from companion.core.types import NeighbourMessage, OwnState, Reception
@@ -90,14 +98,70 @@ def _time_single(params: BrainParams) -> float:
     return best / (STEPS * N)
 
 
+def _daemon_inputs(n_nb: int, steps: int = 100):
+    rng = np.random.default_rng(1)
+    out = []
+    for k in range(steps):
+        t = 0.2 * k
+        own = OwnState(t, *rng.normal(0, 0.3, 2), rng.uniform(-3, 3), 1.0, *rng.uniform(1, 3, 2))
+        recs = []
+        for j in range(1, n_nb + 1):
+            d = rng.uniform(0.3, 3.0)
+            msg = NeighbourMessage(j, k + 1, *rng.normal(0, 0.3, 2), rng.uniform(-3, 3), 1.0)
+            recs.append(Reception(msg, t, float(-63 - 20 * np.log10(d) + rng.normal(0, 5))))
+        out.append((own, recs))
+    return out
+
+
+def _time_daemon_form(params: BrainParams, inputs) -> float:
+    """Best CPU seconds per `Brain.step` over a few passes of the inputs."""
+    best = float("inf")
+    for _ in range(3):
+        brain = Brain(params, 0)
+        t0 = time.process_time()
+        for own, recs in inputs:
+            brain.step(own.t_s, own, recs)
+        best = min(best, time.process_time() - t0)
+    return best / len(inputs)
+
+
+def _calibration_ms() -> float:
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.process_time()
+        s = 0
+        for i in range(10**6):
+            s += i
+        best = min(best, time.process_time() - t0)
+    return round(best * 1e3, 1)
+
+
+def _daemon_form(args, params: BrainParams) -> dict:
+    inputs = _daemon_inputs(args.neighbours)
+    n_slots = max(params.n_slots, args.neighbours)
+    out = {"neighbours": args.neighbours, "backend": "compiled" if compiled.enabled() else "numpy"}
+    for k in (1, args.hypotheses):
+        p = replace(params, hypotheses=k, n_slots=n_slots)
+        _time_daemon_form(p, inputs[:3])  # compile or load the kernels outside the timing
+        fast = _time_daemon_form(p, inputs)
+        with compiled.use_numpy():
+            ref = _time_daemon_form(p, inputs)
+        out[f"k{k}_us"] = round(fast * 1e6, 1)
+        out[f"k{k}_numpy_us"] = round(ref * 1e6, 1)
+        out[f"k{k}_compiled_vs_numpy"] = round(ref / fast, 1)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", choices=("paper", "combined"), default="paper")
     ap.add_argument(
         "--hypotheses", type=int, default=8, help="K of the extra hypotheses measurement"
     )
+    ap.add_argument("--neighbours", type=int, default=10, help="neighbours of the daemon form")
     args = ap.parse_args()
     params = BrainParams(task=TaskParams(arena=Arena.square(4.0), policy=args.policy))
+    daemon_form = _daemon_form(args, params)
     single = _time_single(params)
     batched = {r: _time_batched(params, r) for r in (1, 10, 100, 1000)}
     # the same single Brains with K position hypotheses per neighbour, against the paper's one
@@ -108,6 +172,7 @@ def main() -> int:
         json.dumps(
             {
                 "policy": args.policy,
+                "daemon_form": daemon_form,
                 "drones_per_run": N,
                 "single_us_per_drone": round(single * 1e6, 1),
                 "batched_us_per_drone": {str(r): round(b * 1e6, 1) for r, b in batched.items()},
@@ -119,6 +184,8 @@ def main() -> int:
                     "batched_100_us_per_drone": round(batched_k * 1e6, 1),
                     "batched_100_ratio_vs_one_filter": round(batched_k / batched[100], 2),
                 },
+                "calibration_loop_ms": _calibration_ms(),
+                "load_average_1min": round(os.getloadavg()[0], 2),
             }
         )
     )

@@ -668,24 +668,22 @@ class Brain:
 
         state, cmd, rule, dec = decide_step(p, state, t_s, own_a)
         self.state = state
+        # plain floats in one conversion per array (cheaper than a float() per element)
+        rel_pos, rel_vel = dec["rel_pos_body_m"].tolist(), dec["rel_vel_body_mps"].tolist()
+        rng_m, bearing = dec["range_m"].tolist(), dec["bearing_rad"].tolist()
+        alpha, last_rx = dec["cone_alpha_rad"].tolist(), state.last_rx_s.tolist()
         neighbours = tuple(
             NeighbourDiagnostics(
                 sender_id=sid,
                 slot=s,
                 x=state.x[s].copy(),
                 P=state.P[s].copy(),
-                rel_pos_body_m=(
-                    float(dec["rel_pos_body_m"][s, 0]),
-                    float(dec["rel_pos_body_m"][s, 1]),
-                ),
-                rel_vel_body_mps=(
-                    float(dec["rel_vel_body_mps"][s, 0]),
-                    float(dec["rel_vel_body_mps"][s, 1]),
-                ),
-                range_m=float(dec["range_m"][s]),
-                bearing_rad=float(dec["bearing_rad"][s]),
-                cone_alpha_rad=float(dec["cone_alpha_rad"][s]),
-                last_rx_s=float(state.last_rx_s[s]),
+                rel_pos_body_m=(rel_pos[s][0], rel_pos[s][1]),
+                rel_vel_body_mps=(rel_vel[s][0], rel_vel[s][1]),
+                range_m=rng_m[s],
+                bearing_rad=bearing[s],
+                cone_alpha_rad=alpha[s],
+                last_rx_s=last_rx[s],
             )
             for sid, s in sorted(self._slot_of.items(), key=lambda kv: kv[1])
         )
@@ -713,6 +711,13 @@ _OWN_FIELDS = ("vx_body_mps", "vy_body_mps", "yaw_rad", "height_m", "north_m", "
 
 def _finite_reception(r: Reception) -> bool:
     m = r.message
+    total = m.vx_body_mps + m.vy_body_mps + m.yaw_rad + m.height_m + r.rx_time_s
+    if r.rssi_dbm is not None:
+        total += r.rssi_dbm
+    if r.range_m is not None:
+        total += r.range_m
+    if math.isfinite(total):  # the usual case: a finite sum has only finite terms
+        return True
     values = [m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s]
     values += [v for v in (r.rssi_dbm, r.range_m) if v is not None]
     return all(math.isfinite(v) for v in values)
@@ -722,15 +727,16 @@ def _reception_arrays(by_slot: dict[int, Reception], n_slots: int) -> ReceptionA
     """One round of receptions (at most one per slot) as the kernel's arrays."""
     received = np.zeros(n_slots, dtype=bool)
     seq = np.zeros(n_slots, dtype=np.int64)
-    f = np.zeros((7, n_slots))  # vx, vy, yaw, height, rx time, rssi, range
-    f[5:] = np.nan
+    nan = math.nan
+    rows = [[0.0, 0.0, 0.0, 0.0, 0.0, nan, nan] for _ in range(n_slots)]
     for s, r in by_slot.items():
         m = r.message
         received[s] = True
         seq[s] = m.seq
-        f[:5, s] = (m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s)
-        if r.rssi_dbm is not None:
-            f[5, s] = r.rssi_dbm
-        if r.range_m is not None:
-            f[6, s] = r.range_m
+        rssi, rng = r.rssi_dbm, r.range_m
+        rows[s] = [
+            m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s,
+            nan if rssi is None else rssi, nan if rng is None else rng,
+        ]  # fmt: skip
+    f = np.array(rows, dtype=float).T  # vx, vy, yaw, height, rx time, rssi, range
     return ReceptionArrays(received, seq, *f)

@@ -86,10 +86,20 @@ def _consts(params) -> _Consts:
 
 def _flat(a, shape: tuple[int, ...], dtype=np.float64) -> NDArray:
     """`a` as a contiguous flat array of `shape` (broadcast when needed)."""
+    if type(a) is np.ndarray and a.shape == shape and a.dtype == dtype and a.flags.c_contiguous:
+        return a.reshape(-1)
     a = np.asarray(a, dtype=dtype)
     if a.shape != shape:
         a = np.broadcast_to(a, shape)
     return np.ascontiguousarray(a).reshape(-1)
+
+
+def _own(own, batch: tuple[int, ...]) -> list[NDArray]:
+    """The own-state fields as flat float arrays (one conversion for a single drone's floats)."""
+    if not batch and all(isinstance(v, float) for v in own):
+        flat = np.array(own, dtype=float)
+        return [flat[i : i + 1] for i in range(len(own))]
+    return [_flat(a, batch) for a in own]
 
 
 _NO_H = np.empty((0, 1, 10))
@@ -124,7 +134,7 @@ def ingest(params, state, own, rx):
     bk.ingest(
         c.ingest_pars, c.own_var, c.q, c.centre, K, params.init_guess == "one_metre", c.turns,
         x, P, active, last_rx, last_seq, direction, hx, hP, hll,
-        *(_flat(a, batch) for a in own),
+        *_own(own, batch),
         _flat(rx.received, shape, bool), _flat(rx.seq, shape, np.int64),
         *(_flat(a, shape) for a in rx[2:]),
         accepted, ignored, created, n_gated, reset,
@@ -172,13 +182,13 @@ def decide_step(params, state, t_s, own):
     axis = np.empty(n)
     alpha = np.empty(n)
     direction = np.broadcast_to(np.asarray(state.direction_ne, dtype=float), (*batch, 2))
-    vx, vy, yaw, _, north, east = own
+    o = _own(own, batch)
     bk.decide_paper(
         c.decide_pars, c.verts, c.inward, c.centre, c.sched, c.turn_c, c.turn_s, float(t_s),
         np.ascontiguousarray(state.x).reshape(n, 10), state.active.reshape(n),
         np.ascontiguousarray(state.last_rx_s).reshape(n),
         np.ascontiguousarray(direction).reshape(d, 2),
-        *(_flat(a, batch) for a in (vx, vy, yaw, north, east)),
+        *(o[i] for i in (0, 1, 2, 4, 5)),
         cmd, rule, new_dir, n_rej, wall_d, in_cones, rel_pos, rng, axis, alpha,
     )  # fmt: skip
     x = state.x
