@@ -14,6 +14,10 @@ exactly as `swarmlink campaign` runs them. From it:
 - `brain_share`: the share of one cell's CPU time spent inside the Brain (BatchBrain.step),
   measured in-process on configuration 11 with 3 MAVs: the rest is the world (channel,
   dynamics, noise, recording, metrics).
+- `backend`: the core's path (compiled numba kernels or numpy); unless `--no-numpy`, the same
+  slice is run again on the numpy reference (`SWARMLINK_NO_NUMBA=1` in the workers) and
+  `numpy` holds its figures, `compiled_vs_numpy_cpu` the CPU ratio, and `identical_rows` how
+  many result rows (every column but the finish time) are bit-identical between the two.
 
     .venv/bin/python benchmarks/campaign.py [--slice-s 10] [--jobs 2]
 """
@@ -29,6 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from companion.core import compiled
 from sitl_harness.batch import simulator as batch
 from sitl_harness.batch.campaign import run_campaign
 from sitl_harness.batch.campaign_file import load_campaign
@@ -68,10 +73,40 @@ def _cpu_s() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+def _run_slice(sliced, jobs: int, numpy: bool) -> tuple[float, float, list]:
+    """Wall and CPU seconds of the slice and its result rows (numpy: the reference path)."""
+    old = os.environ.get(compiled.NO_NUMBA_ENV)
+    if numpy:
+        os.environ[compiled.NO_NUMBA_ENV] = "1"  # the spawned workers take the numpy path
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0, cpu0 = time.monotonic(), _cpu_s()
+            run_campaign(sliced, tmp, jobs=jobs, quiet=True)
+            wall_s, cpu_s = time.monotonic() - t0, _cpu_s() - cpu0
+            store = ResultStore(tmp, create=False)
+            rows = store.rows()
+            store.close()
+    finally:
+        if old is None:
+            os.environ.pop(compiled.NO_NUMBA_ENV, None)
+        else:
+            os.environ[compiled.NO_NUMBA_ENV] = old
+    return wall_s, cpu_s, rows
+
+
+def _key(row) -> tuple:
+    return tuple(row[k] for k in ("variant", "config", "team_size", "run"))
+
+
+def _same(a, b) -> bool:
+    return all(a[k] == b[k] for k in a.keys() if k != "finished_utc")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--slice-s", type=float, default=10.0, help="simulated seconds per run")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--no-numpy", action="store_true", help="skip the numpy reference run")
     args = ap.parse_args()
 
     full = load_campaign(PAPER, ["avoidance"])
@@ -88,13 +123,7 @@ def main() -> None:
             for t in full.tasks
         ),
     )
-    with tempfile.TemporaryDirectory() as tmp:
-        t0, cpu0 = time.monotonic(), _cpu_s()
-        run_campaign(sliced, tmp, jobs=args.jobs, quiet=True)
-        wall_s, cpu_s = time.monotonic() - t0, _cpu_s() - cpu0
-        store = ResultStore(tmp, create=False)
-        rows = store.rows()
-        store.close()
+    wall_s, cpu_s, rows = _run_slice(sliced, args.jobs, numpy=False)
     drone_s = sum(json.loads(r["metrics"])["sim_time_s"] * r["team_size"] for r in rows)
     run_s = sum(json.loads(r["metrics"])["sim_time_s"] for r in rows)
     alive = sum(1 for r in rows if not r["collided"])
@@ -102,9 +131,33 @@ def main() -> None:
     cost_per_run_s = wall_s / run_s
     projected_s = wall_s + alive * (duration_s - args.slice_s) * cost_per_run_s
     projected_cpu_s = cpu_s + alive * (duration_s - args.slice_s) * cpu_s / run_s
+    out = {
+        "backend": "compiled" if compiled.enabled() else "numpy",
+        "drone_seconds_per_wall_second": round(drone_s / wall_s, 1),
+        "projected_paper_campaign_s": round(projected_s, 1),
+        "slice_wall_s": round(wall_s, 2),
+        "slice_cpu_s": round(cpu_s, 2),
+        "projected_paper_campaign_cpu_s": round(projected_cpu_s, 1),
+        "projected_on_idle_cores_s": round(projected_cpu_s / args.jobs, 1),
+    }
+    if not args.no_numpy:
+        np_wall, np_cpu, np_rows = _run_slice(sliced, args.jobs, numpy=True)
+        ref = {_key(r): r for r in np_rows}
+        out["numpy"] = {
+            "slice_wall_s": round(np_wall, 2),
+            "slice_cpu_s": round(np_cpu, 2),
+            "projected_paper_campaign_cpu_s": round(
+                np_cpu + alive * (duration_s - args.slice_s) * np_cpu / run_s, 1
+            ),
+        }
+        out["compiled_vs_numpy_cpu"] = round(np_cpu / cpu_s, 2)
+        out["identical_rows"] = f"{sum(_same(r, ref[_key(r)]) for r in rows)} of {len(rows)}"
+    with compiled.use_numpy():
+        out["numpy_brain_share"] = round(_brain_share(full, args.slice_s), 3)
     print(
         json.dumps(
-            {
+            out
+            | {
                 "drone_seconds_per_wall_second": round(drone_s / wall_s, 1),
                 "projected_paper_campaign_s": round(projected_s, 1),
                 "slice_wall_s": round(wall_s, 2),

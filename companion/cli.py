@@ -20,7 +20,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("config", type=Path, help="daemon configuration (TOML) to validate")
         parser.set_defaults(_command="check-config")
         return
-    parser.add_argument("--config", type=Path, required=True, help="daemon configuration (TOML)")
+    parser.add_argument("--config", type=Path, help="daemon configuration (TOML); required")
+    parser.add_argument(
+        "--warm-up",
+        action="store_true",
+        help="only compile (or load) the core's numba kernels into their cache, say how long "
+        "it took, and exit (run once after installing); needs no --config",
+    )
     parser.add_argument(
         "--duration-s",
         type=float,
@@ -49,6 +55,16 @@ def _load(path: Path):
 
 def run(args: argparse.Namespace) -> int:
     """Validate the configuration, then (for `fly`) run the daemon until a signal."""
+    if args._command == "fly" and args.warm_up:
+        from companion.warmup import warm_up
+
+        warm = warm_up()
+        why = f" ({warm.reason})" if warm.reason else ""
+        print(f"warm-up: {warm.backend} core ready in {warm.seconds:.2f} s{why}")
+        return 0
+    if args.config is None:
+        print("swarmlink fly: --config FILE is required (or --warm-up)", file=sys.stderr)
+        return EXIT_BAD_CONFIG
     cfg = _load(args.config)
     if cfg is None:
         return EXIT_BAD_CONFIG

@@ -65,6 +65,7 @@ from companion.errors import (
 )
 from companion.flightlog import FlightLog, FlightLogError, RejectRecorder
 from companion.keys import swarm_codec
+from companion.warmup import warm_up
 from radio_drivers import open_radio
 from radio_drivers.base import Frame, RadioDriver
 from radio_drivers.errors import RadioError
@@ -179,6 +180,8 @@ class Daemon:
         Raises VehicleNotFoundError / DaemonError when it cannot start.
         """
         async with contextlib.AsyncExitStack() as stack:
+            warm = warm_up()  # compile or load the core's kernels before anything flies
+            log.info("warm-up: %s core ready in %.2f s", warm.backend, warm.seconds)
             t0 = self.clock()
             self.flightlog = self._open_log(t0)
             stack.callback(self._close_log)

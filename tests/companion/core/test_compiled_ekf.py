@@ -173,3 +173,16 @@ def test_cache_dir_falls_back_to_the_user_cache_when_the_package_dir_is_not_writ
     env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
     assert compiled.select_cache_dir(a_file, env) == str(tmp_path / "cache" / "swarmlink" / "numba")
     assert compiled.select_cache_dir(a_file, {"NUMBA_CACHE_DIR": "/given"}) is None
+
+
+def test_fly_warm_up_fills_the_cache_and_says_how_long_it_took():
+    out = subprocess.run(
+        [sys.executable, "-m", "swarmlink", "fly", "--warm-up"],
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    backend = "compiled" if compiled.AVAILABLE else "numpy"
+    assert out.stdout.startswith(f"warm-up: {backend} core ready in "), out.stdout
