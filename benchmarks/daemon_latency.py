@@ -10,6 +10,10 @@
 - `cpu_percent_one_core`: the daemon process's CPU (user + system, /proc) while N neighbours
   talk at 5 Hz each; `cpu_percent_baseline` the same daemon flying with no neighbour, measured
   first in the same run, and `cpu_ratio_vs_baseline` their ratio.
+- `rss_mb`: the daemon's resident memory (VmRSS) at the end of the window; `startup_s`: from
+  starting `swarmlink fly` to its first setpoint (it connects, warms the core up, takes off);
+  `backend`: the core's path in the daemon (`--numpy` sets SWARMLINK_NO_NUMBA=1 for it;
+  `--cold-cache` gives it an empty NUMBA_CACHE_DIR, so it compiles every kernel first).
 - `load_average`: the machine's 1-minute load average at the start and end of each run (other
   work on the machine stretches the latencies; CPU time is the daemon's own, not wall time).
 
@@ -161,6 +165,20 @@ class Rig:
     log_path: Path
 
 
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process (VmRSS from /proc/<pid>/status), MB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return round(int(line.split()[1]) / 1024.0, 1)
+    return math.nan
+
+
+#: environment for the daemon (set by main from --numpy / --cold-cache)
+DAEMON_ENV: dict[str, str] = {}
+#: when the last `swarmlink fly` was started (monotonic s)
+DAEMON_STARTED_S = [math.nan]
+
+
 @contextlib.contextmanager
 def flying_daemon(prefix: str, **config_sections: dict) -> Iterator[Rig]:
     """Start router, vehicle and `swarmlink fly` (sections override the generated config);
@@ -196,10 +214,14 @@ def flying_daemon(prefix: str, **config_sections: dict) -> Iterator[Rig]:
                 log={"path": str(log_path)},
                 **config_sections,
             )
+            daemon_env = {**env, **DAEMON_ENV}
+            if daemon_env.get("NUMBA_CACHE_DIR") == "cold":
+                daemon_env["NUMBA_CACHE_DIR"] = str(tmp / "numba-cache")
+            DAEMON_STARTED_S[0] = time.monotonic()
             daemon = subprocess.Popen(
                 [sys.executable, "-m", "swarmlink", "fly", "--config",
                  str(write_config(cfg, tmp / "drone.toml"))],
-                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=daemon_env,
                 start_new_session=True,
             )  # fmt: skip
             children.append(daemon)
@@ -242,12 +264,15 @@ def run_once(args: argparse.Namespace, step_on_reception: bool) -> dict:
         t_start = time.monotonic()
         cpu_load = cpu_percent(daemon.pid, args.seconds)
         t_end = time.monotonic()
+        rss = rss_mb(daemon.pid)
         neighbours.stop()
         daemon.send_signal(signal.SIGTERM)
         code = daemon.wait(timeout=30.0)
-        sent_s, steps, rx_s, rejects = [], [], [], 0
+        sent_s, steps, rx_s, rejects, first_s = [], [], [], 0, math.inf
         for rec in read_flightlog(rig.log_path, {"/command", "/reception", "/reject"}):
             t = rec.data["t_s"]
+            if rec.topic == "/command":
+                first_s = min(first_s, t)
             if not t_start <= t <= t_end:  # same host: both use CLOCK_MONOTONIC
                 continue
             if rec.topic == "/command":
@@ -272,6 +297,8 @@ def run_once(args: argparse.Namespace, step_on_reception: bool) -> dict:
         "receptions_per_s": round(len(rx_s) / (t_end - t_start), 1),
         "setpoints_per_s": round(len(steps) / (t_end - t_start), 1),
         "rejected": rejects,
+        "rss_mb": rss,
+        "startup_s": round(first_s - DAEMON_STARTED_S[0], 2),
         "daemon_exit_code": code,
         "load_average": [load_start, load_average()],
     }
@@ -284,21 +311,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baseline-seconds", type=float, default=8.0)
     parser.add_argument("--seed", type=int, default=6)
     parser.add_argument("--quick", action="store_true", help="short windows (smoke test)")
+    parser.add_argument("--numpy", action="store_true", help="daemon on the numpy reference")
+    parser.add_argument("--cold-cache", action="store_true", help="daemon compiles its kernels")
+    parser.add_argument("--one-mode", action="store_true", help="skip the other_mode run")
     args = parser.parse_args(argv)
+    if args.numpy:
+        DAEMON_ENV["SWARMLINK_NO_NUMBA"] = "1"
+    if args.cold_cache:
+        DAEMON_ENV["NUMBA_CACHE_DIR"] = "cold"
     if args.quick:
         args.seconds, args.baseline_seconds = 5.0, 3.0
     from companion.config import RatesConfig
 
     default_eager = RatesConfig().step_on_reception
     default = run_once(args, step_on_reception=default_eager)
-    other = run_once(args, step_on_reception=not default_eager)
+    other = None if args.one_mode else run_once(args, step_on_reception=not default_eager)
     out = {
         **default,
+        "backend": "numpy" if args.numpy else "compiled (unless numba cannot import)",
+        "numba_cache": "cold" if args.cold_cache else "warm",
         "mode": f"default (rates.step_on_reception = {str(default_eager).lower()})",
         "neighbours": args.neighbours,
         "seconds": args.seconds,
         "cpus": os.cpu_count(),
-        "other_mode": {"step_on_reception": not default_eager, **other},
+        "other_mode": other and {"step_on_reception": not default_eager, **other},
     }
     print(json.dumps(out))
     return 0
