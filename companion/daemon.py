@@ -55,6 +55,7 @@ from companion.flightlog import FlightLog, FlightLogError, RejectRecorder
 from companion.keys import swarm_codec
 from companion.radio_link import RadioLink
 from companion.stats import DaemonStats
+from companion.warmup import warm_up
 from radio_drivers import open_radio
 from radio_drivers.base import RadioDriver
 from radio_drivers.errors import RadioError
@@ -140,6 +141,8 @@ class Daemon:
         always before it arms or commands the vehicle; DaemonError when a loop fails later.
         """
         async with contextlib.AsyncExitStack() as stack:
+            warm = warm_up()  # compile or load the core's kernels before anything flies
+            log.info("warm-up: %s core ready in %.2f s", warm.backend, warm.seconds)
             t0 = self.clock()
             self.flightlog = self._open_log(t0)
             stack.callback(self._close_log)

@@ -1,0 +1,43 @@
+"""Call every compiled kernel once on tiny inputs, through the public core functions, so that
+numba compiles them (or loads them from its cache) before the caller needs them fast."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.core import ekf
+from companion.core.models import Models
+
+
+def run() -> None:
+    """One call of each kernel (the EKF bank with every observation kind, health check,
+    likelihood)."""
+    m = Models()
+    z_own = np.zeros((1, 8))
+    x, P = ekf.initial_state(z_own, m.own)
+    valid = np.ones(1, dtype=bool)
+    obs = [
+        ekf.Observation(m.own, z_own),
+        ekf.Observation(m.rssi, np.full((1, 1), -63.0), valid, ekf.CHI2_1DOF_99),
+        ekf.Observation(m.uwb, np.ones((1, 1)), valid),
+    ]
+    x, P, _ = ekf.step(x, P, np.full(1, 0.2), obs, m.process)
+    ekf.update(x, P, obs)
+    ekf.health_check(x, P, x, P)
+    ekf.log_likelihood(x, P, obs[1])
+    ekf.log_likelihood(x, P, obs[2])
+    run_brain()
+
+
+def run_brain() -> None:
+    """One Brain step of each kind the daemon and simulator use (K = 1 and K > 1, RSSI and
+    UWB, a new and a known neighbour)."""
+    from companion.core.brain import Brain, BrainParams
+    from companion.core.types import NeighbourMessage, OwnState, Reception
+
+    for k in (1, 2):
+        brain = Brain(BrainParams(hypotheses=k), own_id=0)
+        own = OwnState(0.0, 0.1, 0.0, 0.0, 1.0, 1.0, 1.0)
+        for t in (0.0, 0.2):
+            msg = NeighbourMessage(1, int(t * 10) + 1, 0.0, 0.1, 0.5, 1.0)
+            brain.step(t, own, [Reception(msg, t, rssi_dbm=-65.0, range_m=1.5)])
