@@ -1,0 +1,47 @@
+"""The import layering of DESIGN.md holds in the source: no back-edge, no module-level cycle."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _import_graph():
+    spec = importlib.util.spec_from_file_location("import_graph", ROOT / "scripts/import_graph.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["import_graph"] = module  # dataclasses look their module up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_no_import_points_against_the_layers():
+    ig = _import_graph()
+    edges = ig.graph()
+    assert len(edges) > 100, "the scan found almost no imports: the script is broken"
+    assert [f"{e.src} -> {e.dst}" for e in ig.back_edges(edges)] == []
+
+
+def test_no_module_level_import_cycle():
+    ig = _import_graph()
+    assert ig.cycles(ig.graph()) == []
+
+
+def test_the_scan_sees_a_back_edge_and_a_cycle(tmp_path):
+    """The checks can fail: a planted back-edge and a planted cycle are both found."""
+    ig = _import_graph()
+    (tmp_path / "companion" / "core").mkdir(parents=True)
+    (tmp_path / "radio_drivers").mkdir()
+    (tmp_path / "companion" / "__init__.py").write_text("")
+    (tmp_path / "companion" / "core" / "__init__.py").write_text("")
+    (tmp_path / "companion" / "core" / "a.py").write_text("from companion import b\n")
+    (tmp_path / "companion" / "b.py").write_text("import companion.core.a\n")
+    (tmp_path / "radio_drivers" / "__init__.py").write_text("")
+    (tmp_path / "radio_drivers" / "x.py").write_text("def f():\n    from companion import b\n")
+    edges = ig.graph(tmp_path)
+    bad = {(e.src, e.dst, e.lazy) for e in ig.back_edges(edges)}
+    assert ("companion.core.a", "companion.b", False) in bad  # core reaching outside itself
+    assert ("radio_drivers.x", "companion.b", True) in bad  # a lazy import still counts
+    assert ig.cycles(edges) == [["companion.b", "companion.core.a"]]
