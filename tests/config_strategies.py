@@ -62,6 +62,8 @@ def for_annotation(annotation: Any, metadata: list[Any] | None = None) -> st.Sea
         return st.sampled_from(args)
     if origin in (typing.Union, types.UnionType):
         return st.one_of(*(for_annotation(a, metadata) for a in args))
+    if annotation is Any:
+        return toml_values
     if annotation is type(None):
         return st.none()
     if annotation is bool:

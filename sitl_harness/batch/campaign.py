@@ -3,7 +3,9 @@
 `swarmlink campaign FILE --out DIR [--jobs J] [--variants a,b]` expands the file into cells
 (variant, configuration, team size), runs each cell's runs as one batch
 (`sitl_harness.batch.simulator`) across J processes, and stores one row per run in
-`DIR/results.sqlite` the moment it finishes.
+`DIR/results.sqlite` the moment it finishes. With `--scheduler tcp://HOST:8786` (a running Dask
+cluster) or `--cluster local:N` (a Dask LocalCluster) the runs go out in batches of Dask tasks
+instead (`sitl_harness.batch.cluster`); a campaign may be resumed with any executor.
 Run it again after a kill and only the missing runs are simulated. `swarmlink campaign report DIR`
 writes the summary, tables and figures (`sitl_harness.batch.report`).
 
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -33,7 +36,7 @@ from typing import Any
 from sitl_harness.batch.campaign_file import Campaign, CellTask, load_campaign
 from sitl_harness.batch.simulator import resolved
 from sitl_harness.batch.store import RESULTS_FILE, ResultStore
-from sitl_harness.errors import CampaignConfigError, ResultsError
+from sitl_harness.errors import CampaignConfigError, HarnessError, ResultsError
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +64,13 @@ class Progress:
         self._left = {t.key: len(t.runs) for t in tasks}  # runs not finished, per cell
         self._t = {t.key: 0.0 for t in tasks}  # simulated time reached, per cell
         self._finished_run_s = 0.0
+        self.cluster: Any = None  #: cluster.ClusterStats when running on Dask
+
+    def status(self, cluster: Any) -> None:
+        """The cluster's state changed (workers connected, tasks retried)."""
+        self.cluster = cluster
+        if self.done < self.total:  # the last run already showed the final line
+            self._maybe_show()
 
     def tick(self, key: tuple[str, int, int], t_s: float) -> None:
         """A worker's cell has reached simulated time `t_s`."""
@@ -94,6 +104,8 @@ class Progress:
             f"{self.label} [{bar}] {self.done}/{self.total} runs  "
             f"{elapsed:5.0f} s elapsed  ETA <= {_fmt_s(self.eta_s(now))}"
         )
+        if self.cluster is not None:
+            text += f"  {self.cluster.workers} workers, {self.cluster.retried} tasks retried"
         if self.tty:
             end = "\n" if self.done >= self.total else ""
             print("\r" + text, end=end, file=self.stream, flush=True)
@@ -147,14 +159,26 @@ def _cost(task: CellTask) -> float:
 
 
 def run_campaign(
-    campaign: Campaign, out_dir: str | Path, jobs: int = 1, quiet: bool = False
+    campaign: Campaign,
+    out_dir: str | Path,
+    jobs: int = 1,
+    quiet: bool = False,
+    scheduler: str | None = None,
+    cluster_workers: int | None = None,
+    task_s: float | None = None,
 ) -> dict[str, Any]:
-    """Simulate every run missing from `out_dir`; returns {"simulated", "skipped", "wall_s"}."""
+    """Simulate every run missing from `out_dir`; returns {"simulated", "skipped", "wall_s"}.
+
+    Local worker processes (`jobs`) by default; on Dask with `scheduler` (a running scheduler's
+    address) or `cluster_workers` (a LocalCluster of that many processes), in batches of about
+    `task_s` seconds of work per task (default `cluster.TARGET_TASK_S`).
+    """
     store = ResultStore(out_dir)
     t0 = time.monotonic()
     try:
         store.set_meta("campaign_file", str(campaign.path))
         store.set_meta("campaign", campaign.spec.model_dump())
+        store.set_meta("sweeps", campaign.sweep_meta())
         todo: list[tuple[CellTask, str]] = []
         skipped = 0
         for task in campaign.tasks:
@@ -174,14 +198,22 @@ def run_campaign(
         total = sum(len(t.runs) for t, _ in todo)
         by_key = {t.key: (t, p) for t, p in todo}
         progress = None if quiet else Progress([t for t, _ in todo], campaign.spec.campaign.name)
+        on_dask = scheduler is not None or cluster_workers is not None
+        if on_dask:
+            where = scheduler or f"a Dask LocalCluster of {cluster_workers} process(es)"
+        else:
+            where = f"{jobs} process(es)"
         if not quiet:
             print(
                 f"campaign {campaign.spec.campaign.name}: {total} runs to simulate in "
-                f"{len(todo)} cells ({skipped} already in {store.dir / RESULTS_FILE}), "
-                f"{jobs} process(es)",
+                f"{len(todo)} cells ({skipped} already in {store.dir / RESULTS_FILE}), on {where}",
                 file=sys.stderr,
             )
-        if todo:
+        if todo and on_dask:
+            _execute_dask(
+                campaign, todo, by_key, store, progress, scheduler, cluster_workers, task_s
+            )
+        elif todo:
             _execute(todo, by_key, store, progress, jobs)
         return {"simulated": total, "skipped": skipped, "wall_s": time.monotonic() - t0}
     finally:
@@ -232,6 +264,44 @@ def _execute(
         pool.terminate()
 
 
+def campaign_digest(campaign: Campaign) -> str:
+    """A digest of the campaign's meaning (its validated file), naming its Dask tasks."""
+    text = json.dumps(campaign.spec.model_dump(), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _execute_dask(
+    campaign: Campaign,
+    todo: list[tuple[CellTask, str]],
+    by_key: dict[tuple[str, int, int], tuple[CellTask, str]],
+    store: ResultStore,
+    progress: Progress | None,
+    scheduler: str | None,
+    cluster_workers: int | None,
+    task_s: float | None,
+) -> None:
+    from sitl_harness.batch import cluster  # dask only when asked for
+
+    target_s = cluster.TARGET_TASK_S if task_s is None else task_s
+    batches = [b for task, _ in todo for b in cluster.split_batches(task, target_s)]
+    client, local = cluster.open_client(scheduler, cluster_workers)
+    try:
+        runner = cluster.DaskRunner(client, campaign_digest(campaign))
+
+        def on_batch(batch: CellTask, results: list[tuple[int, dict[str, Any]]]) -> None:
+            task, params_json = by_key[batch.key]
+            for run, metrics in results:
+                store.add(task, run, params_json, metrics)
+                if progress:
+                    progress.advance(batch.key, metrics["sim_time_s"])
+
+        runner.run(batches, on_batch, progress.status if progress else None)
+    finally:
+        client.close()
+        if local is not None:
+            local.close()
+
+
 class _LocalQueue:
     """The in-process stand-in for the worker queue: stores rows straight away."""
 
@@ -267,6 +337,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     run_p.add_argument("file", type=Path, help="campaign TOML, e.g. configs/campaigns/paper.toml")
     run_p.add_argument("--out", type=Path, required=True, help="results directory")
     run_p.add_argument("--jobs", type=int, default=mp.cpu_count(), help="worker processes")
+    where = run_p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--scheduler", metavar="tcp://HOST:8786", help="run on this running Dask scheduler"
+    )
+    where.add_argument(
+        "--cluster", metavar="local:N", help="run on a Dask LocalCluster of N worker processes"
+    )
+    run_p.add_argument(
+        "--task-seconds", type=float, default=None, metavar="S",
+        help="on Dask: seconds of work per task (default 2; 0.5-5 is sensible)",
+    )  # fmt: skip
     run_p.add_argument("--variants", default=None, help="comma-separated subset of variants")
     run_p.add_argument("--report", action="store_true", help="write the report when done")
     rep_p = sub.add_parser("report", help="summary.json, tables and figures of a results dir")
@@ -298,9 +379,19 @@ def run(args: argparse.Namespace) -> int:
         if args.jobs < 1:
             print("--jobs must be >= 1", file=sys.stderr)
             return 2
+        cluster_workers = None
+        if args.cluster is not None:
+            kind, _, count = args.cluster.partition(":")
+            if kind != "local" or not count.isdigit() or int(count) < 1:
+                print(f"--cluster {args.cluster!r}: use local:N, e.g. local:4", file=sys.stderr)
+                return 2
+            cluster_workers = int(count)
         variants = args.variants.split(",") if args.variants else None
         campaign = load_campaign(args.file, variants)
-        res = run_campaign(campaign, args.out, jobs=args.jobs)
+        res = run_campaign(
+            campaign, args.out, jobs=args.jobs, scheduler=args.scheduler,
+            cluster_workers=cluster_workers, task_s=args.task_seconds,
+        )  # fmt: skip
         print(
             f"{res['simulated']} runs simulated, {res['skipped']} already done, "
             f"{res['wall_s']:.1f} s; results in {args.out / RESULTS_FILE}"
@@ -311,3 +402,6 @@ def run(args: argparse.Namespace) -> int:
     except (CampaignConfigError, ResultsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except HarnessError as exc:  # the cluster cannot be reached, a batch failed on it
+        print(f"error: {exc}", file=sys.stderr)
+        return 1

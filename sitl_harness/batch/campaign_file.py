@@ -9,6 +9,9 @@ The file (see configs/campaigns/paper.toml for a documented example)::
     [variants.NAME]  description, avoidance, configs, team_sizes, runs, compare_to,
                      optional (run only when named with --variants),
                      sim = {...}, channel = {...}, brain = {...}
+    [sweeps.NAME]    description, base, configs, runs, optional,
+                     grid = {team_size = [...], "channel.rssi_noise_db" = [...], ...}
+                     (every combination becomes a variant: `sitl_harness.batch.sweep`)
 
 `sim` keys are `batch.SimParams` fields, `channel` keys `channel.ChannelParams` fields, `brain`
 keys `BrainParams` fields (nested tables for nested parameter groups). Unknown keys and bad values
@@ -26,11 +29,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
 
 from companion import configfile
 from companion.configfile import merge_overrides
 from sitl_harness.batch.simulator import Cell, SimParams, validate_brain_overrides
+from sitl_harness.batch.sweep import Sweep, SweepPoint, apply_point, expand_sweep, grid_problems
 from sitl_harness.channel import ChannelParams
 from sitl_harness.errors import CampaignConfigError, ParameterError
 
@@ -75,6 +79,7 @@ class CampaignFile(_Strict):
     configs: list[ConfigEntry]
     defaults: Overrides = Field(default_factory=Overrides)
     variants: dict[str, Variant]
+    sweeps: dict[str, Sweep] = Field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -100,13 +105,28 @@ class Campaign:
     path: Path
     spec: CampaignFile
     tasks: tuple[CellTask, ...]
+    #: every variant by name: the file's own and one per sweep point
+    variants: dict[str, Variant] = dataclasses.field(default_factory=dict)
+    #: the sweeps' points by sweep name
+    sweeps: dict[str, tuple[SweepPoint, ...]] = dataclasses.field(default_factory=dict)
 
     @property
     def n_runs(self) -> int:
         return sum(len(t.runs) for t in self.tasks)
 
+    def sweep_meta(self) -> dict[str, Any]:
+        """What the report needs to plot the sweeps: their grid keys and every point's values."""
+        return {
+            name: {
+                "keys": list(self.spec.sweeps[name].grid),
+                "description": self.spec.sweeps[name].description,
+                "points": {p.variant: p.values for p in points},
+            }
+            for name, points in self.sweeps.items()
+        }
+
     def compare_to(self, variant: str) -> str | None:
-        v = self.spec.variants[variant]
+        v = self.variants[variant]
         base = v.compare_to if v.compare_to is not None else self.spec.campaign.baseline
         return None if base == variant else base
 
@@ -142,37 +162,93 @@ def load_campaign(path: str | Path, variants: Sequence[str] | None = None) -> Ca
         keys_doc=CAMPAIGN_KEYS_DOC,
     )  # fmt: skip
     problems: list[str] = []
-    tasks = _expand(spec, variants, problems)
+    every, sweeps, where = _all_variants(spec, problems)
+    tasks = _expand(spec, every, where, _chosen(spec, sweeps, variants, problems), problems)
     if problems:
         raise CampaignConfigError(
             "\n".join([f"{path}: {len(problems)} problem(s) in the campaign:"] + problems)
         )
-    return Campaign(path, spec, tuple(tasks))
+    return Campaign(path, spec, tuple(tasks), every, sweeps)
+
+
+def _all_variants(
+    spec: CampaignFile, problems: list[str]
+) -> tuple[dict[str, Variant], dict[str, tuple[SweepPoint, ...]], dict[str, str]]:
+    """The file's variants plus one per sweep point, the sweeps' points, and where each variant
+    is declared in the file (for messages)."""
+    every = dict(spec.variants)
+    where = {name: f"variants.{name}" for name in spec.variants}
+    sweeps: dict[str, tuple[SweepPoint, ...]] = {}
+    for name, sweep in spec.sweeps.items():
+        found = grid_problems(name, sweep)
+        if sweep.base is not None and sweep.base not in spec.variants:
+            found.append(f"  sweeps.{name}.base: no variant named {sweep.base!r}")
+        if name in spec.variants:
+            found.append(f"  sweeps.{name}: a variant has the same name")
+        problems.extend(found)
+        if found:
+            continue
+        base = spec.variants[sweep.base] if sweep.base is not None else Variant()
+        points = expand_sweep(name, sweep)
+        for point in points:
+            try:
+                variant = Variant.model_validate(apply_point(base.model_dump(), point, sweep))
+            except ValidationError as exc:
+                problems.append(f"  sweeps.{name} ({point.variant}): {exc.errors()[0]['msg']}")
+                continue
+            if point.variant in every:
+                problems.append(f"  sweeps.{name}: {point.variant} is also a variant's name")
+            every[point.variant] = variant
+            where[point.variant] = f"sweeps.{name} ({point.variant})"
+        sweeps[name] = tuple(points)
+    return every, sweeps, where
+
+
+def _chosen(
+    spec: CampaignFile,
+    sweeps: dict[str, tuple[SweepPoint, ...]],
+    variants: Sequence[str] | None,
+    problems: list[str],
+) -> list[str]:
+    """The variants to run: `variants` (a sweep's name selects all its points) or, by default,
+    every variant and sweep not marked optional."""
+    if variants is None:
+        names = [name for name, v in spec.variants.items() if not v.optional]
+        for name, points in sweeps.items():
+            if not spec.sweeps[name].optional:
+                names.extend(p.variant for p in points)
+        return names
+    names = []
+    known = ", ".join([*spec.variants, *spec.sweeps])
+    for name in variants:
+        if name in spec.variants:
+            names.append(name)
+        elif name in sweeps:
+            names.extend(p.variant for p in sweeps[name])
+        elif name not in spec.sweeps:  # a broken sweep is reported already
+            problems.append(f"  --variants: no variant or sweep named {name!r} (known: {known})")
+    return names
 
 
 def _expand(
-    spec: CampaignFile, variants: Sequence[str] | None, problems: list[str]
+    spec: CampaignFile,
+    every: dict[str, Variant],
+    where_declared: dict[str, str],
+    chosen: list[str],
+    problems: list[str],
 ) -> list[CellTask]:
-    """The cells of `spec` (variants `variants`, default: every non-optional one); every
-    problem found is appended to `problems` as an indented `  field: message` line."""
+    """The cells of the `chosen` variants (of `every`); every problem found is appended to
+    `problems` as an indented `  field: message` line."""
     configs = {c.id: c for c in spec.configs}
     if len(configs) != len(spec.configs):
         problems.append("  configs: configuration ids must be unique")
     base = spec.campaign.baseline
     if base is not None and base not in spec.variants:
         problems.append(f"  campaign.baseline: no variant named {base!r}")
-    if variants is None:
-        chosen = [name for name, v in spec.variants.items() if not v.optional]
-    else:
-        chosen = list(variants)
-    known = ", ".join(spec.variants)
-    for name in chosen:
-        if name not in spec.variants:
-            problems.append(f"  --variants: no variant named {name!r} (known: {known})")
     tasks = []
-    for name in (n for n in chosen if n in spec.variants):
-        v = spec.variants[name]
-        where = f"variants.{name}"
+    for name in chosen:
+        v = every[name]
+        where = where_declared[name]
         if v.compare_to is not None and v.compare_to not in spec.variants:
             problems.append(f"  {where}.compare_to: no variant named {v.compare_to!r}")
         try:

@@ -42,6 +42,7 @@ VALID = {
     "defaults.sim": st.just({}),
     "defaults.channel": st.just({}),
     "defaults.brain": st.just({}),
+    "sweeps": st.just({}),  # sweeps: test_sweeps_expand_into_named_variants
 }
 
 
