@@ -210,8 +210,8 @@ def _chosen(
     variants: Sequence[str] | None,
     problems: list[str],
 ) -> list[str]:
-    """The variants to run: `variants` (a sweep's name selects all its points) or, by default,
-    every variant and sweep not marked optional."""
+    """The variants to run: `variants` (variants, sweep points, or a sweep's name for all its
+    points) or, by default, every variant and sweep not marked optional."""
     if variants is None:
         names = [name for name, v in spec.variants.items() if not v.optional]
         for name, points in sweeps.items():
@@ -220,8 +220,9 @@ def _chosen(
         return names
     names = []
     known = ", ".join([*spec.variants, *spec.sweeps])
+    points = {p.variant for ps in sweeps.values() for p in ps}
     for name in variants:
-        if name in spec.variants:
+        if name in spec.variants or name in points:
             names.append(name)
         elif name in sweeps:
             names.extend(p.variant for p in sweeps[name])

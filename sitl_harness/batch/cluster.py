@@ -50,9 +50,10 @@ __all__ = [
 #: the work one task should carry (seconds on one core): long enough to hide the ~10 ms a task
 #: costs the scheduler, short enough that a lost worker loses little and the load balances
 TARGET_TASK_S = 2.0
-#: measured on a 2-core x86 machine (December 2026): per tick, a batch costs about
-#: TICK_S + RUN_TICK_S * team_size**2 per run in it
-TICK_S, RUN_TICK_S = 0.85e-3, 0.04e-3
+#: CPU time measured on a 2-core x86 machine (December 2026): per 0.1 s tick, a batch costs about
+#: TICK_S, plus RUN_TICK_S * team_size**2 per run in it (the lock-step batch is cheap per run:
+#: cutting a cell into many small batches costs far more than it balances)
+TICK_S, RUN_TICK_S = 3e-3, 0.05e-3
 #: worker-event topic: a worker announces each batch it starts (the client counts repeats)
 START_TOPIC = "swarmlink-batch-start"
 

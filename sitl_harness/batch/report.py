@@ -15,7 +15,8 @@ the difference when many runs reach it. Also: `arena_side_m`, `diameter_m`, `den
 Figures (names follow the paper's): flight_time_bars.png (`fig:avoidanceresults_FT_bargraphs`),
 density.png (`fig:simulationdensityrelations`), noise_case_studies.png (`fig:noiseimprovements`),
 trajectories.png (`fig:behavior_circle`: two runs re-simulated from their stored seeds, which also
-checks that the stored result is reproduced).
+checks that the stored result is reproduced); and sweep_NAME.png for every sweep of the campaign
+file (`sitl_harness.batch.sweep_plot`: each metric against the swept parameter, 95 % intervals).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from sitl_harness.batch.store import ResultStore
+from sitl_harness.batch.sweep_plot import plot_sweeps
 from sitl_harness.errors import ResultsError
 
 SUMMARY_FILE = "summary.json"
@@ -134,6 +136,7 @@ def write_report(out_dir: str | Path, figures: bool = True, quiet: bool = False)
     try:
         rows = store.rows()
         spec = store.meta("campaign")
+        sweeps = store.meta("sweeps") or {}
     finally:
         store.close()
     if not rows:
@@ -146,7 +149,7 @@ def write_report(out_dir: str | Path, figures: bool = True, quiet: bool = False)
     if not quiet:
         print(text)
     if figures:
-        for path in write_figures(out, rows, summary):
+        for path in [*write_figures(out, rows, summary), *plot_sweeps(out, rows, sweeps)]:
             if not quiet:
                 print(f"wrote {path}")
     if not quiet:

@@ -109,3 +109,73 @@ def test_every_problem_is_reported_with_file_and_key(tmp_path):
         "variants.no_lobes.configs: no configuration with id 9",
     ):
         assert needle in msg, (needle, msg)
+
+
+SWEEP = CAMPAIGNS / "sweep_team_noise.toml"
+
+
+def test_sweeps_expand_into_named_variants_sharing_seeds():
+    campaign = load_campaign(SWEEP)
+    names = [f"noise_team[channel.rssi_noise_db={v}]" for v in ("0", "2.5", "5", "10")]
+    assert list(dict.fromkeys(t.variant for t in campaign.tasks)) == names  # base is optional
+    assert len(campaign.tasks) == 4 * 3 and campaign.n_runs == 4 * 3 * 8
+    cells = {t.key: t for t in campaign.tasks}
+    for noise, name in zip((0.0, 2.5, 5.0, 10.0), names, strict=True):
+        for m in (2, 3, 4):
+            task = cells[(name, 1, m)]
+            assert task.cell.channel.rssi_noise_db == noise and task.cell.team_size == m
+            assert task.cell.sim.duration_s == 60.0 and len(task.runs) == 8
+            assert task.seeds == cells[(names[0], 1, m)].seeds  # common random numbers
+    meta = campaign.sweep_meta()["noise_team"]
+    assert meta["keys"] == ["channel.rssi_noise_db", "team_size"]
+    assert meta["points"][names[1]] == {"channel.rssi_noise_db": 2.5}
+    # --variants takes a sweep's name for all its points, or a point on its own
+    assert {t.variant for t in load_campaign(SWEEP, ["noise_team"]).tasks} == set(names)
+    assert {t.variant for t in load_campaign(SWEEP, [names[2]]).tasks} == {names[2]}
+
+
+def test_brain_and_sim_grids_and_their_names(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(
+        SWEEP.read_text().replace(
+            'grid = { "channel.rssi_noise_db" = [0.0, 2.5, 5.0, 10.0], team_size = [2, 3, 4] }',
+            'grid = { "brain.hypotheses" = [1, 4], "brain.task.policy" = ["paper", "combined"], '
+            '"sim.message_period_s" = [0.2] }\nruns = 2',
+        )
+    )
+    campaign = load_campaign(path)
+    variants = list(dict.fromkeys(t.variant for t in campaign.tasks))
+    assert variants[0] == (
+        "noise_team[brain.hypotheses=1,brain.task.policy=paper,sim.message_period_s=0.2]"
+    )
+    assert len(variants) == 4 and all(len(t.runs) == 2 and t.team_size == 2 for t in campaign.tasks)
+    last = [t for t in campaign.tasks if t.variant == variants[-1]][0]
+    assert last.cell.brain == {"hypotheses": 4, "task": {"policy": "combined"}}
+
+
+@pytest.mark.parametrize(
+    "grid, needle",
+    [
+        (
+            '{ "channel.rssi_noise" = [1.0] }',
+            "sweeps.noise_team.grid.channel.rssi_noise: unknown key",
+        ),
+        ("{ colour = [1] }", "sweeps.noise_team.grid.colour: unknown parameter 'colour'"),
+        ('{ "sim.duration_s" = [] }', "sweeps.noise_team.grid.sim.duration_s: an empty grid"),
+        ("{ team_size = [2, 9] }", "sweeps.noise_team (noise_team) (config 1, 9 MAVs)"),
+        ('{ "brain.no_such" = [1] }', "brain: unknown key 'no_such'"),
+        (
+            '{ "channel.gamma" = [-1.0] }',
+            "sweeps.noise_team (noise_team[channel.gamma=-1]).channel",
+        ),
+    ],
+)
+def test_a_bad_grid_is_refused_naming_file_and_key(tmp_path, grid, needle):
+    path = tmp_path / "bad.toml"
+    text = SWEEP.read_text()
+    old = 'grid = { "channel.rssi_noise_db" = [0.0, 2.5, 5.0, 10.0], team_size = [2, 3, 4] }'
+    assert old in text
+    path.write_text(text.replace(old, f"grid = {grid}"))
+    with pytest.raises(CampaignConfigError) as err:
+        load_campaign(path)
+    assert str(err.value).startswith(str(path)) and needle in str(err.value), str(err.value)
