@@ -106,8 +106,9 @@ def tables(summary: list[dict[str, Any]]) -> str:
     for s in summary:
         groups[(s["config"], s["team_size"])].append(s)
     lines = []
+    w = max([16, *(len(s["variant"]) + 1 for s in summary)])  # sweep points have long names
     head = (
-        f"{'variant':<16}{'runs':>5}{'flight time s':>20}{'collided':>9}{'coverage':>9}"
+        f"{'variant':<{w}}{'runs':>5}{'flight time s':>20}{'collided':>9}{'coverage':>9}"
         f"{'range m':>9}{'bear rad':>9}{'border':>7}{'z':>8}{'p':>9}"
     )
     for (config, team), rows in sorted(groups.items()):
@@ -120,7 +121,7 @@ def tables(summary: list[dict[str, Any]]) -> str:
         for s in rows:
             ft = f"{s['mean_flight_time_s']:.1f} +- {_f(s['ci95_s'], '.1f')}"
             lines.append(
-                f"{s['variant']:<16}{s['runs']:>5}{ft:>20}{s['collided_share']:>9.2f}"
+                f"{s['variant']:<{w}}{s['runs']:>5}{ft:>20}{s['collided_share']:>9.2f}"
                 f"{_f(s['coverage'], '.3f'):>9}{_f(s['range_rmse_m'], '.2f'):>9}"
                 f"{_f(s['bearing_rmse_rad'], '.2f'):>9}{_f(s['border_collision_share'], '.2f'):>7}"
                 f"{_f(s['z'], '.2f'):>8}{_f(s['p'], '.1e'):>9}"

@@ -2,8 +2,9 @@
 
 One PNG per sweep (`sweep_NAME.png`): a column per metric (mean flight time, share of runs that
 collided, range RMSE), a row per configuration; the x axis is the sweep's first grid key, and
-every combination of its other keys (team size among them) is one line. Intervals are normal
-95 % intervals of the mean (1.96 standard errors; for the collided share the binomial one).
+every combination of its other keys (team size among them) is one line. Intervals are 95 %
+intervals of the mean: 1.96 standard errors, and for the collided share the Wilson score
+interval (which stays inside [0, 1]).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["METRICS", "SweepLine", "plot_sweeps", "sweep_lines"]
+__all__ = ["METRICS", "SweepLine", "mean_interval", "plot_sweeps", "sweep_lines"]
 
 #: (row column, axis label, binary?) of every plotted metric
 METRICS = (
@@ -35,20 +36,25 @@ class SweepLine:
     label: str  #: the held keys, e.g. "team_size=3"
     x: tuple[Any, ...]
     mean: tuple[float, ...]
-    ci95: tuple[float, ...]  #: half-widths (NaN where undefined)
+    lo: tuple[float, ...]  #: lower end of the 95 % interval (NaN where undefined)
+    hi: tuple[float, ...]  #: upper end
     runs: tuple[int, ...]
 
 
-def _mean_ci(values: list[float], binary: bool) -> tuple[float, float]:
+def mean_interval(values: list[float], binary: bool) -> tuple[float, float, float]:
+    """(mean, low, high) of the 95 % interval of the mean of `values` (None/NaN left out)."""
     v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
     if not v:
-        return math.nan, math.nan
-    m = float(np.mean(v))
-    if len(v) < 2:
-        return m, math.nan
-    if binary:
-        return m, 1.96 * math.sqrt(m * (1 - m) / len(v))
-    return m, 1.96 * float(np.std(v, ddof=1)) / math.sqrt(len(v))
+        return math.nan, math.nan, math.nan
+    m, n, z = float(np.mean(v)), len(v), 1.96
+    if binary:  # Wilson score interval
+        centre = (m + z * z / (2 * n)) / (1 + z * z / n)
+        half = z * math.sqrt(m * (1 - m) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+        return m, centre - half, centre + half
+    if n < 2:
+        return m, math.nan, math.nan
+    half = z * float(np.std(v, ddof=1)) / math.sqrt(n)
+    return m, m - half, m + half
 
 
 def sweep_lines(rows: list[dict[str, Any]], meta: dict[str, Any]) -> list[SweepLine]:
@@ -65,16 +71,17 @@ def sweep_lines(rows: list[dict[str, Any]], meta: dict[str, Any]) -> list[SweepL
                           f"{k}={values[k]}" for k in held)  # fmt: skip
         for metric, _, _ in METRICS:
             groups[(r["config"], metric, label, values[x_key])].append(r)
-    lines: dict[tuple[int, str, str], list[tuple[Any, float, float, int]]] = defaultdict(list)
+    lines: dict[tuple[int, str, str], list[tuple[Any, float, float, float, int]]]
+    lines = defaultdict(list)
     for (config, metric, label, x), runs in groups.items():
         binary = dict((m, b) for m, _, b in METRICS)[metric]
-        mean, ci = _mean_ci([r[metric] for r in runs], binary)
-        lines[(config, metric, label)].append((x, mean, ci, len(runs)))
+        mean, lo, hi = mean_interval([r[metric] for r in runs], binary)
+        lines[(config, metric, label)].append((x, mean, lo, hi, len(runs)))
     out = []
     for (config, metric, label), pts in sorted(lines.items(), key=lambda kv: str(kv[0])):
         pts.sort(key=lambda p: (not isinstance(p[0], int | float), p[0]))
-        x, mean, ci, n = zip(*pts, strict=True)
-        out.append(SweepLine(config, metric, label, x, mean, ci, n))
+        x, mean, lo, hi, n = zip(*pts, strict=True)
+        out.append(SweepLine(config, metric, label, x, mean, lo, hi, n))
     return out
 
 
@@ -99,8 +106,9 @@ def plot_sweeps(out: Path, rows: list[dict[str, Any]], sweeps: dict[str, Any]) -
                 for ln in (ln for ln in lines if ln.config == config and ln.metric == metric):
                     numeric = all(isinstance(v, int | float) for v in ln.x)
                     xs = list(ln.x) if numeric else list(range(len(ln.x)))
+                    yerr = np.abs(np.array([ln.mean, ln.mean]) - np.array([ln.lo, ln.hi]))
                     ax.errorbar(
-                        xs, ln.mean, yerr=ln.ci95, marker="o", capsize=3, label=ln.label or None
+                        xs, ln.mean, yerr=yerr, marker="o", capsize=3, label=ln.label or None
                     )
                     if not numeric:
                         ax.set_xticks(xs, [str(v) for v in ln.x])
