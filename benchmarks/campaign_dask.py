@@ -6,7 +6,9 @@ start-up (process pool spawn, LocalCluster start):
 
 - `local_processes`: the default executor, `--jobs W` worker processes;
 - `local_cluster_W`: a Dask LocalCluster of W single-threaded worker processes, and of 1;
-- `dask_overhead`: local_cluster_W wall / local_processes wall - 1 (target <= 0.10);
+- `dask_overhead`: local_cluster_W wall / local_processes wall - 1 (target <= 0.10), and
+  `dask_overhead_after_startup` with the LocalCluster's start-up and shutdown
+  (`cluster_startup_s`, measured on its own) taken out: what a long campaign pays;
 - `scaling_efficiency`: runs/s with W workers / (W x runs/s with 1);
 - `per_task_overhead_ms`: a LocalCluster's round trip per no-op task, submitted in the same
   bounded window the campaign uses (what a batch of runs must outweigh).
@@ -14,7 +16,7 @@ start-up (process pool spawn, LocalCluster start):
 Every executor must store the same rows (checked: `rows_equal`). The 1-minute load average is
 recorded before and after: on a shared machine the numbers move with it. Prints one JSON object.
 
-    .venv/bin/python benchmarks/campaign_dask.py [--runs 8] [--workers 2] [--tasks 300]
+    .venv/bin/python benchmarks/campaign_dask.py [--runs 24] [--workers 2] [--tasks 300]
 """
 
 from __future__ import annotations
@@ -51,6 +53,19 @@ def _timed(campaign_path: Path, out: Path, **executor: object) -> tuple[float, l
     return wall, _rows(out)
 
 
+def cluster_startup_s(workers: int) -> float:
+    """Seconds to start a LocalCluster of `workers` processes, connect, and close it again."""
+    from distributed import Client, LocalCluster
+
+    t0 = time.perf_counter()
+    with LocalCluster(
+        n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        host="127.0.0.1",
+    ) as cluster, Client(cluster) as client:  # fmt: skip
+        client.submit(int, 0).result()
+    return time.perf_counter() - t0
+
+
 def per_task_overhead_ms(n_tasks: int, workers: int) -> float:
     """Round trip per no-op task on a LocalCluster, `2 x workers` tasks in flight."""
     from distributed import Client, LocalCluster, as_completed
@@ -75,7 +90,7 @@ def per_task_overhead_ms(n_tasks: int, workers: int) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=int, default=8, help="runs per cell of the tiny campaign")
+    parser.add_argument("--runs", type=int, default=24, help="runs per cell of the tiny campaign")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--tasks", type=int, default=300, help="no-op tasks for the overhead")
     args = parser.parse_args()
@@ -93,6 +108,7 @@ def main() -> int:
     one_s, rows_1 = _timed(campaign, tmp / "cluster_1", cluster_workers=1)
     print(f"LocalCluster of 1: {one_s:.1f} s", file=sys.stderr)
     overhead_ms = per_task_overhead_ms(args.tasks, w)
+    startup_w, startup_1 = cluster_startup_s(w), cluster_startup_s(1)
     out = {
         "runs": n_runs,
         "workers": w,
@@ -101,7 +117,11 @@ def main() -> int:
         f"local_cluster_{w}_runs_per_s": n_runs / cluster_s,
         "local_cluster_1_runs_per_s": n_runs / one_s,
         "dask_overhead": cluster_s / local_s - 1.0,
+        f"cluster_startup_s_{w}_workers": startup_w,
+        "cluster_startup_s_1_worker": startup_1,
+        "dask_overhead_after_startup": (cluster_s - startup_w) / local_s - 1.0,
         "scaling_efficiency": (n_runs / cluster_s) / (w * n_runs / one_s),
+        "scaling_efficiency_after_startup": ((one_s - startup_1) / (cluster_s - startup_w)) / w,
         "per_task_overhead_ms": overhead_ms,
         "rows_equal": rows == rows_w == rows_1,
         "load_avg_1min_before": load_before,

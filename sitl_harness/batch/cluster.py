@@ -117,7 +117,7 @@ def open_client(scheduler: str | None, local_workers: int | None) -> tuple[Clien
             host="127.0.0.1",
         )
         return Client(cluster), cluster
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, RuntimeError) as exc:  # RuntimeError: a worker did not start
         where = scheduler or f"a LocalCluster of {local_workers} workers"
         raise ClusterError(f"cannot connect to {where}: {exc}") from exc
 
