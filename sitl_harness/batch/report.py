@@ -15,7 +15,8 @@ the difference when many runs reach it. Also: `arena_side_m`, `diameter_m`, `den
 Figures (names follow the paper's): flight_time_bars.png (`fig:avoidanceresults_FT_bargraphs`),
 density.png (`fig:simulationdensityrelations`), noise_case_studies.png (`fig:noiseimprovements`),
 trajectories.png (`fig:behavior_circle`: two runs re-simulated from their stored seeds, which also
-checks that the stored result is reproduced).
+checks that the stored result is reproduced); and sweep_NAME.png for every sweep of the campaign
+file (`sitl_harness.batch.sweep_plot`: each metric against the swept parameter, 95 % intervals).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from sitl_harness.batch.store import ResultStore
+from sitl_harness.batch.sweep_plot import plot_sweeps
 from sitl_harness.errors import ResultsError
 
 SUMMARY_FILE = "summary.json"
@@ -104,8 +106,9 @@ def tables(summary: list[dict[str, Any]]) -> str:
     for s in summary:
         groups[(s["config"], s["team_size"])].append(s)
     lines = []
+    w = max([16, *(len(s["variant"]) + 1 for s in summary)])  # sweep points have long names
     head = (
-        f"{'variant':<16}{'runs':>5}{'flight time s':>20}{'collided':>9}{'coverage':>9}"
+        f"{'variant':<{w}}{'runs':>5}{'flight time s':>20}{'collided':>9}{'coverage':>9}"
         f"{'range m':>9}{'bear rad':>9}{'border':>7}{'z':>8}{'p':>9}"
     )
     for (config, team), rows in sorted(groups.items()):
@@ -118,7 +121,7 @@ def tables(summary: list[dict[str, Any]]) -> str:
         for s in rows:
             ft = f"{s['mean_flight_time_s']:.1f} +- {_f(s['ci95_s'], '.1f')}"
             lines.append(
-                f"{s['variant']:<16}{s['runs']:>5}{ft:>20}{s['collided_share']:>9.2f}"
+                f"{s['variant']:<{w}}{s['runs']:>5}{ft:>20}{s['collided_share']:>9.2f}"
                 f"{_f(s['coverage'], '.3f'):>9}{_f(s['range_rmse_m'], '.2f'):>9}"
                 f"{_f(s['bearing_rmse_rad'], '.2f'):>9}{_f(s['border_collision_share'], '.2f'):>7}"
                 f"{_f(s['z'], '.2f'):>8}{_f(s['p'], '.1e'):>9}"
@@ -134,6 +137,7 @@ def write_report(out_dir: str | Path, figures: bool = True, quiet: bool = False)
     try:
         rows = store.rows()
         spec = store.meta("campaign")
+        sweeps = store.meta("sweeps") or {}
     finally:
         store.close()
     if not rows:
@@ -146,7 +150,7 @@ def write_report(out_dir: str | Path, figures: bool = True, quiet: bool = False)
     if not quiet:
         print(text)
     if figures:
-        for path in write_figures(out, rows, summary):
+        for path in [*write_figures(out, rows, summary), *plot_sweeps(out, rows, sweeps)]:
             if not quiet:
                 print(f"wrote {path}")
     if not quiet:
