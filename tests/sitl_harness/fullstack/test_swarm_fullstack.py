@@ -52,6 +52,12 @@ def _no_child_left(metrics: dict, out_dir: Path) -> None:
 
 FLIGHT_S = 45.0  #: flight time of the shared 3-drone run
 
+#: The shared run flies FLIGHT_S of real time (plus start-up, stop and plotting) inside the setup
+#: of whichever of its tests runs first: the suite's 120 s per-test limit, a hang guard, is less
+#: than that takes on a busy machine (`-k avoid` under a CPU hog: test_avoidance_fires errored
+#: with "Timeout (>120.0s)" while the report plotted). The guard here allows for the flights.
+pytestmark = pytest.mark.timeout(600)
+
 
 @pytest.fixture(scope="module")
 def three_drones(tmp_path_factory):
