@@ -36,10 +36,10 @@ from numpy.typing import NDArray
 from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
 from companion.core.cones import ConeParams
 from companion.core.task import Arena, TaskParams
+from ground.metrics import SquareArena, run_metrics, segment_min_distance_m
 from sitl_harness import dynamics
 from sitl_harness.channel import ChannelParams, LinkNoise, draw_link_noise, sample_links
 from sitl_harness.errors import ParameterError
-from sitl_harness.metrics import SquareArena, run_metrics, segment_min_distance_m
 
 NOISE_BLOCK_TICKS = 64  #: ticks of noise drawn per run at a time
 PROGRESS_EVERY_TICKS = 100  #: how often `simulate` reports its simulated time

@@ -2,7 +2,7 @@
 
 Four panels: trajectories in the arena (start, end, collisions), range error and bearing error
 over time for every ordered pair (observer -> neighbour), and a rule timeline per drone. Inputs
-are the arrays `sitl_harness.metrics` works on (truth on one time grid, the metrics' per-pair
+are the arrays `ground.metrics` works on (truth on one time grid, the metrics' per-pair
 error series, rule codes per grid step), so the picture and the numbers cannot disagree.
 """
 
@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from companion.core.types import Rule
-from sitl_harness.metrics import SquareArena
+from ground.metrics import SquareArena
 
 RULE_COLOURS = {
     Rule.NONE: "#d9d9d9",
@@ -45,7 +45,7 @@ def plot_report(
 ) -> Path:
     """Draw the report to `path` (PNG) and return it.
 
-    `pairs` are `sitl_harness.metrics.pair_metrics(..., with_series=True)` rows (rx, tx index
+    `pairs` are `ground.metrics.pair_metrics(..., with_series=True)` rows (rx, tx index
     into `labels`, `range_err_m`, `bearing_err_rad` series on `t_s`, NaN where no estimate);
     `rules` (T, N) are `Rule` codes, `NO_COMMAND` where a drone had not commanded yet.
     """

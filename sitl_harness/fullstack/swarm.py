@@ -15,7 +15,7 @@ is stopped in order (daemons, then autopilots, then the air node) and DIR receiv
                       vehicle, each drone's MAVLink signing key mavlinkN.key (mode 0600)
     droneN.mcap       each daemon's flight log (estimates, commands, rules, events)
     truth.mcap        every truth pose the vehicles published
-    metrics.json      `sitl_harness.metrics.run_metrics` of the run (+ run facts)
+    metrics.json      `ground.metrics.run_metrics` of the run (+ run facts)
     report.png        trajectories, range/bearing error per pair, rule timeline
     logs/NAME.log     every child's output
 
@@ -681,7 +681,7 @@ class SwarmRun:
         return time.monotonic()
 
     def _fly(self, sup: Any, recorder: Any, t0: float) -> str:
-        from sitl_harness.metrics import SquareArena
+        from ground.metrics import SquareArena
 
         arena = SquareArena(self.sc.arena_m)
         contacts: set[tuple[str, str]] = set()
@@ -743,8 +743,8 @@ class SwarmRun:
         self, result: SimResult, t0: float | None, t_end: float, exits: list[Any]
     ) -> dict[str, Any]:
         t_out = time.monotonic()
+        from ground.metrics import SquareArena, rule_counts, run_metrics
         from sitl_harness.fullstack.report import plot_report  # matplotlib only inside
-        from sitl_harness.metrics import SquareArena, rule_counts, run_metrics
 
         facts: dict[str, Any] = {
             "ended_by": result.ended_by,

@@ -6,7 +6,7 @@ writes each pose to MCAP (topic `/truth/<node>`, JSON with a JSON schema, opens 
 flushed every second so an interrupted run keeps what it saw. Every record carries the pose as
 published plus `rx_t_s`, the recorder's monotonic receive time (the clock the daemons' flight logs
 use). `read_truth` gives per-node tracks; `resample` puts them on one time grid for
-`sitl_harness.metrics`.
+`ground.metrics`.
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def _node_order(node: str) -> tuple[int, str]:
 
 @dataclass(frozen=True)
 class TruthGrid:
-    """All nodes' truth on one time grid: what `sitl_harness.metrics` takes."""
+    """All nodes' truth on one time grid: what `ground.metrics` takes."""
 
     nodes: tuple[str, ...]
     t_s: NDArray[np.float64]  #: (T,) recorder monotonic time

@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 
 from companion.flightlog import read_flightlog
+from ground.metrics import estimate_errors
 from sitl_harness.fullstack.processes import pid_alive, supervised_popen
 from sitl_harness.fullstack.swarm import Scenario, SwarmRun, load_run_arrays, load_scenario, run_sim
 from sitl_harness.fullstack.truthlog import read_truth
-from sitl_harness.metrics import estimate_errors
 
 
 def _alive_with(text: str) -> list[int]:

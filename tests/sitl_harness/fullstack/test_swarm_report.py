@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from companion.core.types import Rule
+from ground.metrics import SquareArena, pair_metrics, run_metrics, true_rel_body_m
 from sitl_harness.fullstack.report import NO_COMMAND, plot_report
-from sitl_harness.metrics import SquareArena, pair_metrics, run_metrics, true_rel_body_m
 
 
 def _synthetic_run(seed: int = 4):

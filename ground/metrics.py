@@ -1,7 +1,9 @@
 """Metrics of one run from plain trajectory arrays (paper sec. 5.2), shared by every harness.
 
-The batch simulator and the full-stack harness both record arrays and call these functions, so
-metric names and units are the same everywhere. Shapes: `t_s (T,)`, `pos_ne_m (T, N, 2)`,
+The batch simulator, the full-stack harness and the ground report (`swarmlink ground report`,
+on a recorded real flight) all build arrays and call these functions, so metric names and units
+are the same everywhere. They live in `ground` because sitl_harness may import ground, not the
+other way round. Shapes: `t_s (T,)`, `pos_ne_m (T, N, 2)`,
 `yaw_rad (T, N)`, estimates `est_rel_body_m (T, N_rx, N_tx, 2)` (neighbour j in drone i's body
 frame, x forward, y right) with a mask `est_valid (T, N_rx, N_tx)`, rules `(T, N)` of `Rule` codes.
 
@@ -23,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from companion.core.frames import wrap_angle
 from companion.core.types import Rule
-from sitl_harness.errors import ParameterError
+from ground.errors import MetricsError
 
 COVERAGE_CELL_M = 0.20  #: side of the coverage grid cells (sec. 6.2 of the paper)
 BORDER_MARGIN_M = 0.5  #: a collision this close to a border counts as "near the border"
@@ -43,7 +45,7 @@ class SquareArena:
 
     def __post_init__(self) -> None:
         if not (self.side_m > 0 and math.isfinite(self.side_m)):
-            raise ParameterError(f"arena side_m={self.side_m!r} must be a positive number")
+            raise MetricsError(f"arena side_m={self.side_m!r} must be a positive number")
 
     @property
     def min_ne_m(self) -> NDArray[np.float64]:
@@ -273,7 +275,7 @@ def run_metrics(
     t = np.asarray(t_s, dtype=float)
     p = np.asarray(pos_ne_m, dtype=float)
     if p.ndim != 3 or p.shape[0] != t.size or p.shape[2] != 2:
-        raise ParameterError(f"pos_ne_m must be (T, N, 2) with T={t.size}, got {p.shape}")
+        raise MetricsError(f"pos_ne_m must be (T, N, 2) with T={t.size}, got {p.shape}")
     events = find_collisions(t, p, diameter_m, arena)
     out: dict[str, Any] = {
         "flight_time_s": flight_time_s(t, events),

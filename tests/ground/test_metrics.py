@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from companion.core.types import Rule
-from sitl_harness.metrics import (
+from ground.metrics import (
     SquareArena,
     airspace_density,
     convergence_time_s,
