@@ -33,6 +33,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "companion.bringup.cli",
         "radio bring-up: listen, scan, record, calibrate (any radio spec)",
     ),
+    "ground": (
+        "ground.cli",
+        "the operator's view: discover, show, record, steer the swarm; report a flight",
+    ),
     "check-config": ("companion.cli", "validate a companion daemon configuration (TOML)"),
     "fly": ("companion.cli", "run the companion daemon on a drone (--config FILE)"),
 }

@@ -1,0 +1,251 @@
+"""The ground's picture of the swarm, built from the MAVLink messages it hears (no I/O here).
+
+`SwarmView.handle(msg, endpoint, now_s)` updates one `Vehicle` per MAVLink system: its
+autopilot (component 1: mode, armed, battery, position, yaw) and its companion (component 191:
+state, status texts, per-neighbour estimates, parameters; the schema is ground.companion_link).
+Positions are in one shared north-east frame when the vehicles report it: LOCAL_POSITION_NED
+as is (mocap-fed, or SITL vehicles in one arena), or GLOBAL_POSITION_INT projected about a common
+origin (the first fix heard, or the one given). `true_relative` then gives the true range and
+bearing of a neighbour beside the companion's estimate, with the simulator's own function
+(`ground.metrics.true_rel_body_m`).
+
+Times are the ground's monotonic clock, passed in; `events()` returns what an operator should
+read (a vehicle or companion found, lost, back; a companion's status text).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ground import companion_link as cl
+from ground.metrics import true_rel_body_m
+
+EARTH_RADIUS_M = 6_371_000.0
+LOST_AFTER_S = 5.0  #: a system silent this long is shown as lost (and said once)
+ESTIMATE_FIELDS = ("range_m", "bearing_rad", "range_sd_m", "bearing_sd_rad")
+
+
+@dataclass
+class Estimate:
+    """A companion's newest estimate of one neighbour (bearing in its own body frame)."""
+
+    neighbour_id: int
+    range_m: float = math.nan
+    bearing_rad: float = math.nan
+    range_sd_m: float = math.nan
+    bearing_sd_rad: float = math.nan
+    t_s: float = math.nan  #: when the ground received its newest value
+    time_boot_ms: int = 0
+
+    @property
+    def complete(self) -> bool:
+        return math.isfinite(self.range_m) and math.isfinite(self.bearing_rad)
+
+
+@dataclass
+class Companion:
+    """Component 191 of a system."""
+
+    state: str = "unknown"
+    last_heard_s: float = math.nan
+    lost: bool = False
+    texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=20))
+    estimates: dict[int, Estimate] = field(default_factory=dict)
+    params: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Vehicle:
+    """One MAVLink system: its autopilot's state and, if it has one, its companion."""
+
+    system_id: int
+    endpoint: str = ""  #: where it was heard last (commands go back that way)
+    autopilot: str = ""
+    mode: str = "-"
+    armed: bool = False
+    battery_pct: float | None = None
+    battery_v: float | None = None
+    last_heard_s: float = math.nan
+    lost: bool = False
+    north_m: float = math.nan
+    east_m: float = math.nan
+    down_m: float = math.nan
+    vn_mps: float = math.nan
+    ve_mps: float = math.nan
+    yaw_rad: float = math.nan
+    position_source: str = ""  #: "local" or "global"
+    position_t_s: float = math.nan
+    companion: Companion | None = None
+
+    @property
+    def has_position(self) -> bool:
+        return math.isfinite(self.north_m) and math.isfinite(self.east_m)
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """Something the operator should read."""
+
+    t_s: float
+    system_id: int
+    kind: str  #: vehicle_found, vehicle_lost, vehicle_back, companion_found, ..., text
+    text: str
+    severity: int = 6  #: MAV_SEVERITY (6 info)
+
+
+class SwarmView:
+    """Vehicles and companions by system id, updated message by message."""
+
+    def __init__(
+        self, origin_lat_lon: tuple[float, float] | None = None, lost_after_s: float = LOST_AFTER_S
+    ) -> None:
+        self.vehicles: dict[int, Vehicle] = {}
+        self.origin = origin_lat_lon
+        self.lost_after_s = lost_after_s
+        self.messages = 0
+        self._events: list[Event] = []
+
+    # -- input --------------------------------------------------------------------------------
+
+    def handle(self, msg: Any, endpoint: str, now_s: float) -> None:
+        """Take one message heard on `endpoint` at `now_s`."""
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and msg.type == cl.MAV_TYPE_GCS:
+            return  # another ground station, not a vehicle
+        if sysid in (0, 255) or kind == "BAD_DATA":
+            return
+        self.messages += 1
+        v = self.vehicles.get(sysid)
+        if v is None:
+            if kind != "HEARTBEAT":
+                return  # a system is found by its heartbeat
+            v = self.vehicles[sysid] = Vehicle(sysid)
+            self._event(now_s, sysid, "vehicle_found", f"system {sysid} heard on {endpoint}")
+        v.endpoint = endpoint
+        if compid == cl.COMPANION_COMPONENT:
+            self._companion_message(v, msg, kind, now_s)
+        else:
+            self._autopilot_message(v, msg, kind, now_s)
+
+    def _autopilot_message(self, v: Vehicle, msg: Any, kind: str, now_s: float) -> None:
+        if kind == "HEARTBEAT":
+            if msg.autopilot == 8:  # MAV_AUTOPILOT_INVALID: not an autopilot
+                return
+            from pymavlink import mavutil
+
+            v.last_heard_s = now_s
+            if v.lost:
+                v.lost = False
+                self._event(now_s, v.system_id, "vehicle_back", f"system {v.system_id} back")
+            v.autopilot = {3: "ardupilot", 12: "px4"}.get(msg.autopilot, str(msg.autopilot))
+            v.armed = bool(msg.base_mode & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
+            v.mode = mavutil.mode_string_v10(msg)
+        elif kind == "SYS_STATUS":
+            if msg.battery_remaining >= 0:
+                v.battery_pct = float(msg.battery_remaining)
+            if msg.voltage_battery not in (0, 65535):
+                v.battery_v = msg.voltage_battery / 1000.0
+        elif kind == "LOCAL_POSITION_NED":
+            v.north_m, v.east_m, v.down_m = float(msg.x), float(msg.y), float(msg.z)
+            v.vn_mps, v.ve_mps = float(msg.vx), float(msg.vy)
+            v.position_source, v.position_t_s = "local", now_s
+        elif kind == "GLOBAL_POSITION_INT" and v.position_source != "local":
+            lat, lon = msg.lat / 1e7, msg.lon / 1e7
+            if lat == 0.0 and lon == 0.0:
+                return  # no fix
+            if self.origin is None:
+                self.origin = (lat, lon)
+            v.north_m, v.east_m = _project(lat, lon, self.origin)
+            v.down_m = -msg.relative_alt / 1000.0
+            v.vn_mps, v.ve_mps = msg.vx / 100.0, msg.vy / 100.0
+            if msg.hdg != 65535 and not math.isfinite(v.yaw_rad):
+                v.yaw_rad = math.radians(msg.hdg / 100.0)
+            v.position_source, v.position_t_s = "global", now_s
+        elif kind == "ATTITUDE":
+            v.yaw_rad = float(msg.yaw)
+
+    def _companion_message(self, v: Vehicle, msg: Any, kind: str, now_s: float) -> None:
+        c = v.companion
+        if c is None:
+            if kind != "HEARTBEAT":
+                return
+            c = v.companion = Companion()
+            self._event(now_s, v.system_id, "companion_found", f"companion of {v.system_id} heard")
+        c.last_heard_s = now_s
+        if c.lost:
+            c.lost = False
+            self._event(now_s, v.system_id, "companion_back", f"companion of {v.system_id} back")
+        if kind == "HEARTBEAT":
+            c.state = cl.COMPANION_STATES.get(msg.system_status, str(msg.system_status))
+        elif kind == "STATUSTEXT":
+            text = cl.companion_text(msg.text)
+            c.texts.append((now_s, int(msg.severity), text))
+            self._event(now_s, v.system_id, "text", text, int(msg.severity))
+        elif kind == "NAMED_VALUE_FLOAT":
+            value = cl.decode_estimate_value(msg)
+            if value is None:
+                return
+            e = c.estimates.get(value.neighbour_id)
+            if e is None:
+                e = c.estimates[value.neighbour_id] = Estimate(value.neighbour_id)
+            setattr(e, value.field, value.value)
+            e.t_s, e.time_boot_ms = now_s, value.time_boot_ms
+        elif kind == "PARAM_VALUE":
+            c.params[cl.param_name(msg.param_id)] = float(msg.param_value)
+
+    def tick(self, now_s: float) -> None:
+        """Mark systems and companions silent for `lost_after_s` as lost (said once)."""
+        for v in self.vehicles.values():
+            if not v.lost and now_s - v.last_heard_s > self.lost_after_s:
+                v.lost = True
+                self._event(
+                    now_s, v.system_id, "vehicle_lost", f"system {v.system_id} silent: lost", 4
+                )
+            c = v.companion
+            if c is not None and not c.lost and now_s - c.last_heard_s > self.lost_after_s:
+                c.lost = True
+                self._event(
+                    now_s, v.system_id, "companion_lost", f"companion of {v.system_id} silent", 4
+                )
+
+    # -- output -------------------------------------------------------------------------------
+
+    def events(self) -> list[Event]:
+        """Events since the last call."""
+        out, self._events = self._events, []
+        return out
+
+    def companions(self) -> list[int]:
+        """System ids whose companion was heard (and is not lost)."""
+        return sorted(
+            s for s, v in self.vehicles.items() if v.companion is not None and not v.companion.lost
+        )
+
+    def true_relative(self, rx_id: int, tx_id: int) -> tuple[float, float] | None:
+        """True horizontal range (m) and bearing (rad, in rx's body frame) of tx seen from rx,
+        when both report positions in the same frame and rx its yaw; None otherwise."""
+        rx, tx = self.vehicles.get(rx_id), self.vehicles.get(tx_id)
+        if rx is None or tx is None or not (rx.has_position and tx.has_position):
+            return None
+        if rx.position_source != tx.position_source or not math.isfinite(rx.yaw_rad):
+            return None
+        pos = np.array([[rx.north_m, rx.east_m], [tx.north_m, tx.east_m]])
+        rel = true_rel_body_m(pos, np.array([rx.yaw_rad, 0.0]))[0, 1]
+        return float(np.hypot(rel[0], rel[1])), float(np.arctan2(rel[1], rel[0]))
+
+    def _event(self, t_s: float, sysid: int, kind: str, text: str, severity: int = 6) -> None:
+        self._events.append(Event(t_s, sysid, kind, text, severity))
+
+
+def _project(lat: float, lon: float, origin: tuple[float, float]) -> tuple[float, float]:
+    """North and east metres of (lat, lon) from `origin` (equirectangular: a field is small)."""
+    lat0, lon0 = origin
+    north = math.radians(lat - lat0) * EARTH_RADIUS_M
+    east = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    return north, east
