@@ -2,7 +2,7 @@
 
 `load_run_arrays` reads truth.mcap and every droneN.mcap back onto one time grid (t = 0 when the
 last drone reached its take-off height); `write_outputs` turns them into metrics.json (the shared
-`sitl_harness.metrics.run_metrics` plus the run's facts) and report.png. The numbers are written
+`ground.metrics.run_metrics` plus the run's facts) and report.png. The numbers are written
 even when the picture cannot be drawn, and a run without enough truth still gets its facts.
 """
 
@@ -21,13 +21,13 @@ import numpy as np
 
 from companion.core.types import Rule
 from companion.flightlog import read_flightlog
+from ground.metrics import SquareArena, rule_counts, run_metrics
 from sitl_harness.errors import SimError
 from sitl_harness.fullstack.launchers import DroneSlot
 from sitl_harness.fullstack.processes import ChildExit
 from sitl_harness.fullstack.report import NO_COMMAND, plot_report
 from sitl_harness.fullstack.scenario import Scenario
 from sitl_harness.fullstack.truthlog import read_truth, resample
-from sitl_harness.metrics import SquareArena, rule_counts, run_metrics
 
 __all__ = [
     "GRID_DT_S",

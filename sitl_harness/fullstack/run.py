@@ -15,7 +15,7 @@ is stopped in order (daemons, then autopilots, then the air node) and DIR receiv
                       vehicle, each drone's MAVLink signing key mavlinkN.key (mode 0600)
     droneN.mcap       each daemon's flight log (estimates, commands, rules, events)
     truth.mcap        every truth pose the vehicles published
-    metrics.json      `sitl_harness.metrics.run_metrics` of the run (+ run facts)
+    metrics.json      `ground.metrics.run_metrics` of the run (+ run facts)
     report.png        trajectories, range/bearing error per pair, rule timeline
     logs/NAME.log     every child's output
 
@@ -45,6 +45,7 @@ import zenoh
 from companion.config import CompanionConfig, drone_config, write_config
 from companion.configfile import merge_overrides
 from companion.errors import ConfigError
+from ground.metrics import SquareArena
 from sitl_harness.air import READY_LINE, AirConfig, air_argv
 from sitl_harness.channel import ChannelParams
 from sitl_harness.errors import HarnessError, ScenarioError, SimError
@@ -62,7 +63,6 @@ from sitl_harness.fullstack.processes import (
 )
 from sitl_harness.fullstack.scenario import Scenario, derive_seeds, scenario_to_toml
 from sitl_harness.fullstack.truthlog import TruthRecorder
-from sitl_harness.metrics import SquareArena
 from sitl_harness.truth import TruthPose
 
 __all__ = ["PREVIOUS_OUTPUTS", "SimResult", "SwarmRun", "free_ports", "run_sim"]
