@@ -32,6 +32,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         choices=["DEBUG", "INFO", "WARNING", "ERROR"],
         help="override the config's log.level",
     )
+    parser.add_argument(
+        "--save-params",
+        action="store_true",
+        help="write parameters a ground station sets (SWL_*) back to the --config file "
+        "(rewrites it whole: its comments are lost)",
+    )
     parser.set_defaults(_command="fly")
 
 
@@ -68,4 +74,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from companion.daemon import main as daemon_main
 
-    return daemon_main(cfg, duration_s=args.duration_s, log_level=args.log_level)
+    return daemon_main(
+        cfg, duration_s=args.duration_s, log_level=args.log_level, config_path=args.config,
+        save_params=args.save_params,
+    )  # fmt: skip

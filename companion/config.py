@@ -68,7 +68,12 @@ class AutopilotConfig(_Section):
         "or MAVSDK-style (udpin://HOST:PORT) endpoint",
     )
     backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
-    connect_timeout_s: float = Field(10.0, gt=0, le=600)
+    connect_timeout_s: float = Field(
+        10.0, gt=0, le=600, description="wait this long for the autopilot's heartbeat"
+    )
+    position_timeout_s: float = Field(
+        90.0, gt=0, le=900, description="then this long for a first position (cold ArduPilot ~40 s)"
+    )
     link_timeout_s: float = Field(0.5, gt=0, le=10, description="silence that counts as link loss")
     signing_key_file: Path | None = Field(
         None,

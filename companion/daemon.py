@@ -31,7 +31,8 @@ import logging
 import math
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,13 +40,14 @@ import numpy as np
 from companion import protocol
 from companion.admission import FrameAdmission
 from companion.autopilot import Autopilot, AutopilotState, open_autopilot
+from companion.autopilot.codec import mavlink2
 from companion.autopilot.errors import (
     AutopilotError,
     AutopilotTimeout,
     CommandRejected,
     LinkLostError,
 )
-from companion.config import CompanionConfig
+from companion.config import CompanionConfig, write_config
 from companion.core.brain import BrainDiagnostics, NeighbourDiagnostics
 from companion.core.frames import body_to_ne
 from companion.core.sanity import own_state_problem
@@ -53,6 +55,15 @@ from companion.core.types import NeighbourMessage, Reception, VelocityCommand
 from companion.errors import CompanionError, DaemonError, DaemonStartError, VehicleNotFoundError
 from companion.flightlog import FlightLog, FlightLogError, RejectRecorder
 from companion.keys import swarm_codec
+from companion.operator import (
+    MAV_CMD_HANDBACK,
+    MAV_CMD_LAND,
+    MAV_CMD_PAUSE,
+    MAV_CMD_RESUME,
+    DaemonParams,
+    OperatorLink,
+    Param,
+)
 from companion.radio_link import RadioLink
 from companion.stats import DaemonStats
 from radio_drivers import open_radio
@@ -84,6 +95,8 @@ class Daemon:
         radio_factory: Callable[[CompanionConfig], RadioDriver] | None = None,
         brain_factory: Callable[[CompanionConfig], Any] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        config_path: str | Path | None = None,
+        save_params: bool = False,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -114,7 +127,12 @@ class Daemon:
         self.sanity_limits = cfg.sanity.limits()  #: what own states and messages may plausibly say
         self._last_sane_own_t_s: float | None = None
         self._last_logged_own_t_s = -math.inf
-        self._withheld: str = ""  # why setpoints are withheld right now ("" = commanding)
+        self._withheld: str = "starting"  # why setpoints are withheld now ("" = commanding)
+        self._commanded = False  # a setpoint went out at least once
+        self.paused = False  #: the ground station paused commanding (MAV_CMD_USER_1)
+        self.operator: OperatorLink | None = None  #: the GCS side (pymavlink backend)
+        self.config_path = config_path  #: where `save_params` writes parameter changes
+        self.save_params = save_params
         self._held_yaw_rad: float | None = None
         self._pending: list[Reception] = []
         self._last_step_s = -math.inf
@@ -155,6 +173,8 @@ class Daemon:
             stack.push_async_callback(self.radio_link.close)
             await self._open_radio()
             self.brain = self._start_brain()
+            self._start_operator()
+            stack.push_async_callback(self._close_operator)
             # from here on, however the run ends (a failed take-off too), the vehicle is left
             # with the configured shutdown action
             stack.push_async_callback(self._shutdown_action)
@@ -224,10 +244,12 @@ class Daemon:
         ap_cfg = self.cfg.autopilot
         ap = self._autopilot_factory(self.cfg)
         await stack.enter_async_context(ap)
-        try:
-            state = await ap.wait_ready(ap_cfg.connect_timeout_s)
+        try:  # "it answers" (heartbeat) and "it has a position" are separate waits
+            state = await ap.wait_ready(
+                ap_cfg.connect_timeout_s, state_timeout_s=ap_cfg.position_timeout_s
+            )
         except AutopilotTimeout as exc:
-            self._event("no_vehicle", str(exc))
+            self._event("no_position" if ap.link_ok else "no_vehicle", str(exc))
             raise VehicleNotFoundError(f"cannot start: {exc}") from exc
         self._event("link_up", f"vehicle on {ap_cfg.connection}", flavour=state.flavour,
                     mode=state.mode, armed=state.armed)  # fmt: skip
@@ -475,7 +497,8 @@ class Daemon:
         self._held_yaw_rad = None  # when commanding resumes, hold the heading of that moment
         if self._withheld != reason:
             self._withheld = reason
-            self._event("commanding_stopped", reason)
+            # before the first command there is nothing to stop: the daemon is waiting
+            self._event("commanding_stopped" if self._commanded else "waiting", reason)
 
     def _keep_pending(self, now_s: float, receptions: list[Reception]) -> None:
         """Hold receptions for the next Brain step; during an outage only the recent ones."""
@@ -501,12 +524,28 @@ class Daemon:
         command, diag = self.brain.step(now_s, state.own, receptions)
         self.stats.brain_steps += 1
         try:
-            if not (state.guided and state.armed):
-                self._withhold(now_s, "not_guided" if state.armed else "disarmed")
+            why = self._not_commanding(state)
+            if why:
+                self._withhold(now_s, why)
             else:
                 await self._send_command(now_s, state, command, receptions, trigger)
         finally:  # the setpoint first, the log after
             self._log_estimates(now_s, diag, {r.message.sender_id for r in receptions})
+
+    def _not_commanding(self, state: AutopilotState) -> str:
+        """Why no setpoint may go out now ("" = it may): paused by the ground station, not
+        guided (the pilot's mode always wins: the link's latest heartbeat counts, not only the
+        state sample), disarmed, or not airborne yet (a pilot's take-off must finish first)."""
+        live = self.autopilot.latest if self.autopilot is not None else None
+        if self.paused:
+            return "paused"
+        if not state.armed:
+            return "disarmed"
+        if not state.guided or (live is not None and not live.guided):
+            return "not_guided"
+        if not state.airborne:
+            return "not_airborne"
+        return ""
 
     async def _send_command(
         self,
@@ -520,8 +559,12 @@ class Daemon:
         ap = self.autopilot
         assert ap is not None
         if self._withheld:
-            self._event("commanding_resumed", f"after {self._withheld}")
+            if self._commanded:
+                self._event("commanding_resumed", f"after {self._withheld}")
+            else:
+                self._event("commanding_started", f"after {self._withheld}")
             self._withheld = ""
+            self._commanded = True
         if self._held_yaw_rad is None:
             self._held_yaw_rad = state.own.yaw_rad
         vx, vy, clamped = _clamp(command, self.cfg.safety.max_speed_mps)
@@ -557,6 +600,8 @@ class Daemon:
             self._event("neighbour_lost", f"neighbour {sid} silent: forgotten", sender_id=sid)
         for sid in diag.created:
             self._event("neighbour_new", f"neighbour {sid} heard", sender_id=sid)
+        if self.operator is not None:
+            self.operator.set_neighbours(diag.neighbours)
         if diag.n_reset:
             self._event("filter_reset", f"{diag.n_reset} filter(s) reset by the health check")
         if not heard:
@@ -567,6 +612,95 @@ class Daemon:
             if n.sender_id in heard:
                 flog.write("/estimate", t_s, _estimate_record(n))
 
+    # -- the ground station (companion.operator) ------------------------------------------
+
+    def _start_operator(self) -> None:
+        ap = self.autopilot
+        if not OperatorLink.supported(ap):
+            log.info("no GCS side on the %s backend", self.cfg.autopilot.backend)
+            return
+        params = DaemonParams(lambda: self.cfg, self._apply_param, self._param_refused)
+        commands = {
+            MAV_CMD_PAUSE: self._cmd_pause,
+            MAV_CMD_RESUME: self._cmd_resume,
+            MAV_CMD_HANDBACK: self._cmd_handback,
+            MAV_CMD_LAND: self._cmd_land,
+        }
+        self.operator = OperatorLink(
+            ap, params, commands, clock=self.clock, status=self._gcs_status,
+            rejected=lambda: sum(self.stats.rejected.values()),
+        )  # fmt: skip
+        self.operator.start()
+
+    async def _close_operator(self) -> None:
+        if self.operator is not None:
+            await self.operator.close()
+            self.operator = None
+
+    def _gcs_status(self) -> int:
+        """HEARTBEAT system_status: CRITICAL when blind or deaf, ACTIVE while commanding."""
+        if self._fresh_state(self.clock()) is None or not self.radio_link.ok.is_set():
+            return mavlink2.MAV_STATE_CRITICAL
+        if self._commanded and not self._withheld:
+            return mavlink2.MAV_STATE_ACTIVE
+        return mavlink2.MAV_STATE_STANDBY
+
+    def _apply_param(
+        self, new_cfg: CompanionConfig, param: Param, old: Any, new: Any, source: str
+    ) -> None:
+        """A parameter set from the ground, already validated: in force from the next step."""
+        self.cfg = new_cfg
+        if param.field == "hypotheses":  # the filter bank changes shape: neighbours re-learned
+            self.brain = self._brain_factory(new_cfg)
+        elif hasattr(self.brain, "params"):
+            self.brain.params = new_cfg.brain_params()
+        if param.field == "max_speed_mps" and self.autopilot is not None:
+            self.autopilot.max_speed_mps = new_cfg.safety.max_speed_mps + 1e-6
+        self._event("param_set", f"{param.name} {old} -> {new}", name=param.name,
+                    old=old, new=new, source=source)  # fmt: skip
+        if self.save_params and self.config_path is not None:
+            try:
+                write_config(new_cfg, Path(self.config_path))
+            except OSError as exc:
+                self._event("param_save_failed", f"{self.config_path}: {exc}")
+
+    def _param_refused(self, param: Param, value: float, why: str, source: str) -> None:
+        self._event("param_refused", f"{param.name} = {value:g}: {why}", name=param.name,
+                    value=value, source=source)  # fmt: skip
+
+    def _set_paused(self, paused: bool, why: str) -> None:
+        if self.paused != paused:
+            self.paused = paused
+            self._event("paused" if paused else "unpaused", why)
+
+    def _cmd_pause(self, params: Sequence[float]) -> int:
+        self._set_paused(True, "paused by the ground station")
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _cmd_resume(self, params: Sequence[float]) -> int:
+        self._set_paused(False, "resumed by the ground station")
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    async def _cmd_handback(self, params: Sequence[float]) -> int:
+        self._set_paused(True, "handed back by the ground station")
+        return await self._ground_action("handback", lambda ap: ap.hold())
+
+    async def _cmd_land(self, params: Sequence[float]) -> int:
+        self._set_paused(True, "landing for the ground station")
+        return await self._ground_action("land", lambda ap: ap.land())
+
+    async def _ground_action(self, name: str, action: Callable[[Autopilot], Any]) -> int:
+        ap = self.autopilot
+        if ap is None:
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        try:
+            await action(ap)
+        except AutopilotError as exc:
+            self._event("ground_command_failed", f"{name}: {exc}")
+            return mavlink2.MAV_RESULT_FAILED
+        self._event("ground_command", name, mode=ap.mode if hasattr(ap, "mode") else "")
+        return mavlink2.MAV_RESULT_ACCEPTED
+
     # -- helpers ----------------------------------------------------------------------------
 
     def _event(self, kind: str, message: str = "", **detail: Any) -> None:
@@ -574,6 +708,8 @@ class Daemon:
                 else logging.INFO, "%s: %s", kind, message)  # fmt: skip
         if self.flightlog is not None:
             self.flightlog.event(self.clock(), kind, message, **detail)
+        if self.operator is not None:
+            self.operator.on_event(kind, message)
 
     def _summary(self) -> dict[str, Any]:
         c = self.cfg
@@ -645,7 +781,12 @@ def _default_brain(cfg: CompanionConfig) -> Any:
 
 
 def main(
-    cfg: CompanionConfig, *, duration_s: float | None = None, log_level: str | None = None
+    cfg: CompanionConfig,
+    *,
+    duration_s: float | None = None,
+    log_level: str | None = None,
+    config_path: Path | None = None,
+    save_params: bool = False,
 ) -> int:
     """Run the daemon in this process until SIGINT/SIGTERM; returns the exit code."""
     logging.basicConfig(
@@ -654,7 +795,7 @@ def main(
     )
 
     async def _amain() -> int:
-        daemon = Daemon(cfg)
+        daemon = Daemon(cfg, config_path=config_path, save_params=save_params)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, daemon.stop, f"signal {signal.Signals(sig).name}")

@@ -3,10 +3,15 @@
 `swarmlink vehicle --flavour ardupilot|px4 --mavlink ENDPOINT --id N --home NORTH,EAST` runs one
 vehicle as its own process. It steps `sitl_harness.dynamics.step` (the batch simulator's model)
 and answers what pymavlink clients, ground stations and MAVSDK ask of a real autopilot:
-HEARTBEAT (type, autopilot, base/custom mode, armed), SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED,
+HEARTBEAT (type, autopilot, base/custom mode, armed), SYS_STATUS (a geofence present and healthy,
+as ArduPilot reports it), ATTITUDE, LOCAL_POSITION_NED,
 GLOBAL_POSITION_INT, EXTENDED_SYS_STATE, optional DISTANCE_SENSOR; COMMAND_LONG/INT arm/disarm,
 take-off, land, set mode, REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION), SET_MESSAGE_INTERVAL,
-each with a COMMAND_ACK; SET_POSITION_TARGET_LOCAL_NED in LOCAL_NED, BODY_NED, BODY_OFFSET_NED.
+each with a COMMAND_ACK; SET_POSITION_TARGET_LOCAL_NED in LOCAL_NED, BODY_NED, BODY_OFFSET_NED
+(on ArduPilot a setpoint in GUIDED overrides a take-off under way, as ArduPilot does); MAVLink
+FTP requests get a NAK. With `--gcs ENDPOINT` it has a second MAVLink port and routes between
+its ports as ArduPilot does (routes learned by system/component id), so a ground station on one
+and the companion on the other hear each other.
 ArduPilot GUIDED stops 3 s after the last setpoint; PX4 leaves OFFBOARD (to AUTO.LOITER) 1 s
 after it. Malformed MAVLink is ignored and counted. With `--signing-key FILE` it signs what it
 sends and checks what it receives (MAVLink 2 signing; `--require-signing` refuses unsigned
@@ -69,6 +74,11 @@ __all__ = ["Noise", "SimVehicle", "VehicleConfig", "VehicleServer", "configure",
 log = logging.getLogger(__name__)
 
 _SENSORS = 0b1111 | (1 << 5) | (1 << 10) | (1 << 11) | (1 << 12) | (1 << 15) | (1 << 21)
+#: like ArduPilot: a geofence is present and healthy (not enabled); a GCS reads a missing health
+#: bit as a fence breach
+_SENSORS_PRESENT = _SENSORS | mavlink2.MAV_SYS_STATUS_GEOFENCE
+_FTP_NAK, _FTP_OPEN_RO, _FTP_LIST_DIR = 129, 4, 3
+_FTP_ERR_UNKNOWN_COMMAND, _FTP_ERR_FILE_NOT_FOUND = 7, 10
 
 #: message id -> default rate (Hz) per flavour; ArduPilot streams only what it is asked for
 _DEFAULT_RATES = {
@@ -102,9 +112,12 @@ class VehicleServer:
         self.clock = clock
         self.vehicle = SimVehicle(cfg, clock())
         self.codec = MavlinkCodec(cfg.system_id, mavlink2.MAV_COMP_ID_AUTOPILOT1, cfg.signing)
-        self.transport = MavlinkTransport(
-            cfg.endpoint, self._on_bytes, self.codec.drop_peer, udp_peer_timeout_s=5.0
-        )
+        endpoints = [cfg.endpoint] + ([cfg.gcs_endpoint] if cfg.gcs_endpoint is not None else [])
+        #: one transport per MAVLink port (0: the companion's, 1: the ground station's)
+        self.links = [self._link(i, ep) for i, ep in enumerate(endpoints)]
+        self.transport = self.links[0]
+        self.routes: dict[tuple[int, int], set[int]] = {}  #: (system, component) -> links
+        self.forwarded = 0
         self.rng = np.random.default_rng([cfg.seed, cfg.system_id])
         self.rates_hz: dict[int, float] = dict(_DEFAULT_RATES[cfg.flavour])
         if cfg.distance_sensor:
@@ -112,18 +125,57 @@ class VehicleServer:
         self._next_due: dict[int, float] = {}
         self.ignored = 0  # valid MAVLink that this vehicle does not act on
 
+    def _link(self, index: int, endpoint: Any) -> MavlinkTransport:
+        return MavlinkTransport(
+            endpoint,
+            lambda peer, data: self._on_bytes(index, (index, peer), data),
+            lambda peer: self.codec.drop_peer((index, peer)),
+            udp_peer_timeout_s=5.0,
+        )
+
     @property
     def malformed(self) -> int:
         return self.codec.malformed
 
     # -- receiving --------------------------------------------------------------------------
 
-    def _on_bytes(self, peer: Hashable, data: bytes) -> None:
+    def _on_bytes(self, link: int, peer: Hashable, data: bytes) -> None:
         for msg in self.codec.feed(peer, data):
             try:
-                self._handle(msg)
+                if self._route(link, msg):
+                    self._handle(msg)
             except Exception:  # a bad message must never stop the vehicle
                 log.exception("vehicle %d: error handling %s", self.cfg.system_id, msg.get_type())
+
+    def _route(self, link: int, msg: Any) -> bool:
+        """Forward between ports as ArduPilot does; True if the vehicle itself should act.
+
+        Routes are learned from each message's source (system, component). A message with no
+        target, or a broadcast one, goes to every other port; a targeted one to the ports where
+        its target was heard (component 0: any component of that system). Messages for this
+        vehicle (its system, component 0 or 1) are handled here.
+        """
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        self.routes.setdefault(src, set()).add(link)
+        system = getattr(msg, "target_system", None)
+        component = getattr(msg, "target_component", 0) or 0
+        if len(self.links) > 1:
+            if system is None or system == 0:
+                out = set(range(len(self.links)))
+            else:
+                out = {
+                    i
+                    for (s, c), links in self.routes.items()
+                    if s == system and (component == 0 or c == component)
+                    for i in links
+                }
+            out.discard(link)
+            if out:
+                data = bytes(msg.get_msgbuf())
+                for i in out:
+                    self.links[i].send(data)
+                    self.forwarded += 1
+        return system is None or self._for_me(system, component)
 
     def _for_me(self, system: int, component: int | None = None) -> bool:
         return system in (0, self.cfg.system_id) and component in (None, 0, 1)
@@ -150,6 +202,9 @@ class VehicleServer:
         elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
             if self._for_me(msg.target_system, msg.target_component):
                 self._param(msg)
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            if self._for_me(msg.target_system, msg.target_component):
+                self._ftp_nak(msg)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
                 self._send(self.codec.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
@@ -162,6 +217,28 @@ class VehicleServer:
                 )
         else:
             self.ignored += 1
+
+    def _ftp_nak(self, msg: Any) -> None:
+        """MAVLink FTP is not served: NAK every request (a GCS then falls back, e.g. to
+        PARAM_REQUEST_LIST); a file open or listing says "file not found"."""
+        req = bytes(msg.payload)
+        seq = int.from_bytes(req[0:2], "little") if len(req) >= 2 else 0
+        session = req[2] if len(req) > 2 else 0
+        opcode = req[3] if len(req) > 3 else 0
+        error = (
+            _FTP_ERR_FILE_NOT_FOUND
+            if opcode in (_FTP_OPEN_RO, _FTP_LIST_DIR)
+            else _FTP_ERR_UNKNOWN_COMMAND
+        )
+        header = ((seq + 1) & 0xFFFF).to_bytes(2, "little") + bytes(
+            [session, _FTP_NAK, 1, opcode, 0, 0]
+        )
+        payload = header + bytes(4) + bytes([error])
+        self._send(
+            self.codec.mav.file_transfer_protocol_encode(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), list(payload.ljust(251, b"\0"))
+            )
+        )
 
     def _param(self, msg: Any) -> None:
         """The parameter protocol over the small table in DEFAULT_PARAMS (REAL32 values)."""
@@ -267,7 +344,9 @@ class VehicleServer:
     # -- sending ----------------------------------------------------------------------------
 
     def _send(self, msg: Any) -> None:
-        self.transport.send(self.codec.pack(msg))
+        data = self.codec.pack(msg)
+        for link in self.links:  # the vehicle's own messages go out on every port
+            link.send(data)
 
     def _n(self, sigma: float) -> float:
         return float(self.rng.normal(0.0, sigma)) if sigma > 0 else 0.0
@@ -288,8 +367,9 @@ class VehicleServer:
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_SYS_STATUS:
             return mav.sys_status_encode(
-                _SENSORS, _SENSORS, _SENSORS, 150, 12600, 500, 100, 0, 0, 0, 0, 0, 0
-            )
+                _SENSORS_PRESENT, _SENSORS, _SENSORS_PRESENT, 150, 12600, 500, 100,
+                0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
         if msg_id == mavlink2.MAVLINK_MSG_ID_ATTITUDE:
             a_body = body_to_ne(v.accel_ne, -v.yaw_rad)  # (forward, right) acceleration
             pitch = -math.atan2(float(a_body[0]), 9.81)
@@ -379,7 +459,8 @@ class VehicleServer:
 
     async def run(self, stop: asyncio.Event, ready: asyncio.Event | None = None) -> None:
         """Serve until `stop` is set."""
-        await self.transport.start()
+        for link in self.links:
+            await link.start()
         publisher = None
         session = None
         try:
@@ -413,7 +494,8 @@ class VehicleServer:
                 with contextlib.suppress(Exception):
                     publisher.undeclare()
                 session.close()
-            await self.transport.close()
+            for link in self.links:
+                await link.close()
 
 
 def _counts(counter: dict[str, int]) -> str:
@@ -476,6 +558,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mavlink", required=True, metavar="ENDPOINT", help="e.g. udpin:127.0.0.1:14550"
     )
+    parser.add_argument(
+        "--gcs",
+        metavar="ENDPOINT",
+        help="a second MAVLink port for a ground station, e.g. udpin:127.0.0.1:14551; the "
+        "vehicle routes between its ports as ArduPilot does",
+    )
     parser.add_argument("--id", type=int, required=True, help="MAVLink system id = swarm node id")
     parser.add_argument("--home", default="0,0", metavar="NORTH,EAST", help="start, arena metres")
     parser.add_argument("--yaw", type=float, default=0.0, metavar="DEG", help="initial heading")
@@ -505,6 +593,12 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         endpoint = parse_endpoint(args.mavlink)
     except EndpointError as exc:
         raise ParameterError(f"--mavlink: {exc}") from None
+    gcs_endpoint = None
+    if getattr(args, "gcs", None):
+        try:
+            gcs_endpoint = parse_endpoint(args.gcs)
+        except EndpointError as exc:
+            raise ParameterError(f"--gcs: {exc}") from None
     signing = None
     if args.signing_key is not None:
         try:
@@ -527,6 +621,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         zenoh=args.zenoh,
         truth_rate_hz=args.truth_rate_hz,
         signing=signing,
+        gcs_endpoint=gcs_endpoint,
     )
 
 
@@ -563,7 +658,8 @@ async def _serve(cfg: VehicleConfig) -> int:
     signing = "off" if cfg.signing is None else "required" if cfg.signing.require else "on"
     print(
         f"vehicle {cfg.system_id} ({cfg.flavour}) listening on {cfg.endpoint} "
-        f"home {cfg.home_ne_m[0]:g},{cfg.home_ne_m[1]:g} signing {signing}",
+        + (f"and {cfg.gcs_endpoint} (GCS) " if cfg.gcs_endpoint is not None else "")
+        + f"home {cfg.home_ne_m[0]:g},{cfg.home_ne_m[1]:g} signing {signing}",
         flush=True,
     )
     await task

@@ -92,6 +92,8 @@ class VehicleConfig:
     truth_rate_hz: float = 20.0
     params: MulticopterParams = field(default_factory=MulticopterParams)
     signing: MavlinkSigning | None = None  #: MAVLink 2 signing (key, unsigned refused or not)
+    #: a second MAVLink port (a ground station's); the vehicle routes between its ports
+    gcs_endpoint: Endpoint | None = None
 
     def __post_init__(self) -> None:
         if self.flavour not in ("ardupilot", "px4"):
@@ -100,8 +102,9 @@ class VehicleConfig:
             raise ParameterError(f"--id must be a system id in 1..250, got {self.system_id}")
         if not (self.rate_hz >= 5 and self.truth_rate_hz > 0):
             raise ParameterError("--rate-hz must be >= 5 and --truth-rate-hz > 0")
-        if self.endpoint.kind == "serial":
-            raise ParameterError("the simulated vehicle speaks UDP or TCP, not serial")
+        for ep in (self.endpoint, self.gcs_endpoint):
+            if ep is not None and ep.kind == "serial":
+                raise ParameterError("the simulated vehicle speaks UDP or TCP, not serial")
         if (self.zenoh is None) != (self.swarm is None):
             raise ParameterError("--zenoh and --swarm go together (publishing needs both)")
 
@@ -287,6 +290,12 @@ class SimVehicle:
             return
         self.setpoints_received += 1
         self.last_setpoint_s = now_s
+        if self.guided and self.flavour == "ardupilot" and self.takeoff_to_m is not None:
+            # ArduPilot: a setpoint in GUIDED replaces the take-off under way (a vehicle armed
+            # on the ground and fed zero-vz setpoints stays there and disarms after 10 s)
+            self.takeoff_to_m = None
+            self.hold_height_m = self.height_m
+            self._text("Takeoff overridden by a setpoint", mavlink2.MAV_SEVERITY_WARNING)
         if self.guided or self.flavour == "px4":  # PX4 buffers them even outside OFFBOARD
             self.setpoint = _Setpoint(now_s, vel, pos, vz, yaw, rate)
 

@@ -69,10 +69,25 @@ class AutopilotState:
     link_ok: bool
     flavour: str = ""
     height_source: str = "local"  #: "rangefinder" (fresh DISTANCE_SENSOR) or "local" (-z)
+    #: what the vehicle says of itself: on_ground, takeoff, in_air, landing or unknown
+    landed: str = "unknown"
+
+    @property
+    def airborne(self) -> bool:
+        """Flying and done taking off: the vehicle's landed state says in_air or, when it does
+        not report one, the height is above AIRBORNE_HEIGHT_M."""
+        if self.landed != "unknown":
+            return self.landed == "in_air"
+        return self.own.height_m > AIRBORNE_HEIGHT_M
 
 
 #: a downward rangefinder's height is used while its last reading is this fresh
 RANGEFINDER_FRESH_S = 0.5
+#: airborne, for a vehicle that reports no landed state (EXTENDED_SYS_STATE)
+AIRBORNE_HEIGHT_M = 0.3
+#: before its first state sample, the link is lost only after this much silence: a booting
+#: autopilot sends nothing but 1 Hz heartbeats until its streams start (three missed ones)
+BOOT_LINK_TIMEOUT_S = 3.0
 
 
 def state_sample(
@@ -89,6 +104,7 @@ def state_sample(
     guided: bool,
     link_ok: bool,
     flavour: str,
+    landed: str = "unknown",
 ) -> AutopilotState:
     """One AutopilotState from what a backend heard: local NED position and NE velocity, yaw,
     the latest rangefinder reading; body-frame velocity and height above ground derived here."""
@@ -118,6 +134,7 @@ def state_sample(
         link_ok=link_ok,
         flavour=flavour,
         height_source=source,
+        landed=landed,
     )
 
 
@@ -194,6 +211,7 @@ class Autopilot(abc.ABC):
         self._last_heard = -math.inf
         self._fanout = StateFanout()
         self._latest: AutopilotState | None = None
+        self._streaming = False  # a state sample came since the link (re)came up
         self.links_lost = 0
 
     # -- what a backend implements --------------------------------------------------------------
@@ -399,6 +417,7 @@ class Autopilot(abc.ABC):
             self._on_link_up()
             return
         self.links_lost += 1
+        self._streaming = False
         self._up.clear()
         self._down.set()
         self._on_link_down()
@@ -430,8 +449,10 @@ class Autopilot(abc.ABC):
         range_m: float | None,
         range_t_s: float,
         flavour: str,
+        landed: str = "unknown",
     ) -> None:
         """A new own-state sample: becomes `latest` and goes to every `states()` reader."""
+        self._streaming = True
         mode = self.mode
         self._latest = state_sample(
             t_s=self._clock(),
@@ -446,17 +467,32 @@ class Autopilot(abc.ABC):
             guided=self._is_guided(mode),
             link_ok=self._link_ok,
             flavour=flavour,
+            landed=landed,
         )
         self._fanout.publish(self._latest)
 
+    @property
+    def _silence_limit_s(self) -> float:
+        """link_timeout_s once the vehicle streams its state; more while it only boots."""
+        if self._streaming:
+            return self.link_timeout_s
+        return max(self.link_timeout_s, BOOT_LINK_TIMEOUT_S)
+
     async def _link_watchdog(self) -> None:
-        """Declare the link lost at last-heard + link_timeout_s (not a polling period later)."""
+        """Declare the link lost at last-heard + link_timeout_s (not a polling period later).
+
+        Before the first state sample (an autopilot that boots sends only 1 Hz heartbeats),
+        the limit is BOOT_LINK_TIMEOUT_S, so a booting vehicle does not flap the link.
+        """
         while True:
             if not self._link_ok:
                 await self._up.wait()
                 continue
+            limit_s = self._silence_limit_s
             silent_s = self._clock() - self._last_heard
-            if silent_s >= self.link_timeout_s:
+            if silent_s >= limit_s:
                 self._set_link(False)
                 continue
-            await asyncio.sleep(self.link_timeout_s - silent_s)
+            # wake at the earliest moment the limit could be crossed (it only shrinks when the
+            # first sample comes: then at most link_timeout_s later than exact)
+            await asyncio.sleep(min(limit_s - silent_s, self.link_timeout_s))

@@ -58,6 +58,21 @@ _STREAMS = {  # message id -> rate multiplier of state_rate_hz
     mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0,
     mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.25,
     mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR: 1.0,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.25,  #: landed state (take-off finished?)
+}
+_LANDED = {
+    mavlink2.MAV_LANDED_STATE_ON_GROUND: "on_ground",
+    mavlink2.MAV_LANDED_STATE_IN_AIR: "in_air",
+    mavlink2.MAV_LANDED_STATE_TAKEOFF: "takeoff",
+    mavlink2.MAV_LANDED_STATE_LANDING: "landing",
+}
+#: requests a GCS addresses to the companion component (handed to `gcs_listener`)
+_GCS_REQUESTS = {
+    "PARAM_REQUEST_LIST",
+    "PARAM_REQUEST_READ",
+    "PARAM_SET",
+    "COMMAND_LONG",
+    "COMMAND_INT",
 }
 
 
@@ -115,6 +130,13 @@ class MavlinkAutopilot(Autopilot):
         self.setpoints_sent = 0
         self.out_of_order = 0  #: LOCAL_POSITION_NED samples older than the last one, dropped
         self.handler_errors = 0  #: messages whose handling raised (logged; should stay 0)
+        #: HEARTBEAT system_status of the companion component (the daemon says what it does)
+        self.system_status = mavlink2.MAV_STATE_ACTIVE
+        #: called with each request a GCS addresses to component 191 (params, commands)
+        self.gcs_listener: Callable[[Any], None] | None = None
+        #: called with the size in bytes of each heartbeat sent (a GCS traffic budget counts it)
+        self.on_heartbeat: Callable[[int], None] | None = None
+        self._landed = "unknown"
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -283,9 +305,23 @@ class MavlinkAutopilot(Autopilot):
             log.warning("autopilot %s closed the connection", self.endpoint)
             self._set_link(False)
 
+    def _for_companion(self, msg: Any, kind: str) -> bool:
+        """A GCS request addressed to this component (or a broadcast parameter list)."""
+        system = getattr(msg, "target_system", None)
+        component = getattr(msg, "target_component", None)
+        if system not in (0, self._codec.system):
+            return False
+        return component == MAV_COMP_ID_ONBOARD_COMPUTER or (
+            component == 0 and kind == "PARAM_REQUEST_LIST"
+        )
+
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if kind in _GCS_REQUESTS and self.gcs_listener is not None:
+            if self._for_companion(msg, kind):
+                self.gcs_listener(msg)
+                return
         if kind == "HEARTBEAT":
             if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or msg.type in _NOT_VEHICLES:
                 return
@@ -297,7 +333,15 @@ class MavlinkAutopilot(Autopilot):
                 self._lock_on(src_sys, src_comp, msg.autopilot)
             if (src_sys, src_comp) != self._target():
                 return
+            was_guided = self._is_guided(self.mode)
             self._base_mode, self._custom_mode = msg.base_mode, msg.custom_mode
+            if was_guided and not self._is_guided(self.mode) and self._setpoint is not None:
+                # the pilot (GCS or RC) took the vehicle out of the guided mode: stop streaming
+                # at once, never switch back (the daemon resumes only when it is guided again)
+                log.warning(
+                    "vehicle left %s (now %s): setpoint stream stopped", "guided", self.mode
+                )
+                self._setpoint = None
             self._heard()
             self._refresh_status()
             return
@@ -317,6 +361,8 @@ class MavlinkAutopilot(Autopilot):
                 return
             self._local = msg
             self._publish()
+        elif kind == "EXTENDED_SYS_STATE":
+            self._landed = _LANDED.get(msg.landed_state, "unknown")
         elif kind == "GLOBAL_POSITION_INT":
             self._gpi = msg
         elif kind == "DISTANCE_SENSOR":
@@ -355,6 +401,7 @@ class MavlinkAutopilot(Autopilot):
     def _on_link_down(self) -> None:
         self._local = None  # a new vehicle must report its own state before we trust it
         self._yaw_rad = None
+        self._landed = "unknown"
 
     def _is_guided(self, mode: str) -> bool:
         return self.flavour is not None and mode == modes.GUIDED_MODE[self.flavour]
@@ -370,24 +417,38 @@ class MavlinkAutopilot(Autopilot):
             range_m=self._range_m,
             range_t_s=self._range_t,
             flavour=self.flavour or "",
+            landed=self._landed,
         )
 
     # -- sending ----------------------------------------------------------------------------
 
-    def _send(self, msg: Any) -> None:
-        self._transport.send(self._codec.pack(msg))
+    def _send(self, msg: Any) -> int:
+        data = self._codec.pack(msg)
+        self._transport.send(data)
+        return len(data)
+
+    @property
+    def mav(self) -> Any:
+        """The MAVLink encoder of this link (`mav.statustext_encode(...)`)."""
+        return self._codec.mav
+
+    def send_message(self, msg: Any) -> int:
+        """Send one message as component 191 (e.g. to a GCS); the bytes it took."""
+        return self._send(msg)
 
     def _send_heartbeat(self) -> None:
         mav = self._codec.mav
-        self._send(
+        n = self._send(
             mav.heartbeat_encode(
                 mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                 mavlink2.MAV_AUTOPILOT_INVALID,
                 0,
                 0,
-                mavlink2.MAV_STATE_ACTIVE,
+                self.system_status,
             )
         )
+        if self.on_heartbeat is not None:
+            self.on_heartbeat(n)
 
     def _send_setpoint(self) -> None:
         if self._setpoint is None or self.target_system is None:

@@ -52,6 +52,10 @@ command(22, 0, 0, 0, 0, 0, 0, 1.5, result=4)     # take-off before GUIDED and ar
 command(176, 1, 4)                               # DO_SET_MODE GUIDED
 command(400, 1)                                  # arm
 command(22, 0, 0, 0, 0, 0, 0, 1.5)               # take off to 1.5 m
+while True:                                      # as on ArduPilot: a setpoint during the
+    lp = m.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)  # take-off would
+    if lp is not None and -lp.z > 1.45:          # override it, so wait until it is done
+        break
 print("took off", flush=True)
 while True:                                      # 1 m/s north, heading 0, at 10 Hz
     m.mav.set_position_target_local_ned_send(0, ts, tc, 1, 2503, 0, 0, 0, 1.0, 0, 0,
