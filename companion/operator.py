@@ -72,8 +72,8 @@ class Param:
     def from_float(self, value: float) -> Any:
         if not math.isfinite(value):
             raise ValueError(f"{value} is not a number")
-        if self.kind == "float":
-            return value
+        if self.kind == "float":  # a GCS sends REAL32: 0.8 arrives as 0.800000011920929
+            return float(str(np.float32(value)))
         if value != round(value):
             raise ValueError(f"{value:g} is not a whole number")
         n = int(round(value))

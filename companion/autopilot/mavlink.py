@@ -338,9 +338,7 @@ class MavlinkAutopilot(Autopilot):
             if was_guided and not self._is_guided(self.mode) and self._setpoint is not None:
                 # the pilot (GCS or RC) took the vehicle out of the guided mode: stop streaming
                 # at once, never switch back (the daemon resumes only when it is guided again)
-                log.warning(
-                    "vehicle left %s (now %s): setpoint stream stopped", "guided", self.mode
-                )
+                log.warning("vehicle left the guided mode (now %s): stream stopped", self.mode)
                 self._setpoint = None
             self._heard()
             self._refresh_status()
