@@ -10,8 +10,8 @@ What a GCS (QGC, Mission Planner, MAVProxy) gets from it, through the autopilot'
   `RSD<id>`/`BSD<id>` their standard deviations), a plain message every stock GCS lists and
   graphs, and that no autopilot acts on. One neighbour's four values go out at a time, round
   robin, paced by a byte budget for all unsolicited traffic (`budget_bps`, 500 B/s by default):
-  each neighbour at most `estimate_rate_hz`, less when there are many (10 neighbours: about one
-  update every 3 s each);
+  each neighbour at most `estimate_rate_hz` (1 Hz), less when there are many (measured with
+  10 neighbours: 0.45 Hz each, 499 B/s in all; tests/companion/autopilot/test_gcs_budget.py);
 - the parameter protocol (PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE,
   REAL32) over a `ParamTable`: a refused value is answered with the current value (and a
   STATUSTEXT why), an unknown name gets no PARAM_VALUE (as autopilots do) but a STATUSTEXT;
@@ -97,7 +97,8 @@ class GcsComponent:
         self.budget_bps = budget_bps
         self.estimate_rate_hz = estimate_rate_hz
         self.system_status = mavlink2.MAV_STATE_STANDBY
-        self._tokens = budget_bps  # bytes that may go out now (refilled at budget_bps)
+        self._tokens = 0.0  # bytes that may go out now (refilled at budget_bps, never above it)
+        self._round_bytes = 4 * 25  # what one neighbour's estimate took last time
         self._tokens_t = now_s
         self._text_tokens = float(TEXT_BURST)
         self._text_t = now_s
@@ -148,7 +149,8 @@ class GcsComponent:
         min_gap_s = 1.0 / self.estimate_rate_hz
         for _ in range(len(self._order)):
             sid = self._order[0]
-            if now_s - self._sent_t.get(sid, -math.inf) < min_gap_s or self._tokens <= 0:
+            due = now_s - self._sent_t.get(sid, -math.inf) >= min_gap_s
+            if not due or self._tokens < self._round_bytes:  # never borrow: the budget holds
                 return
             self._order.append(self._order.pop(0))
             self._send_estimate(self._estimates[sid], time_boot_ms)
@@ -156,6 +158,7 @@ class GcsComponent:
 
     def _send_estimate(self, e: Estimate, time_boot_ms: int) -> None:
         mav = self.link.mav
+        start = self.bytes_sent
         for name, value in (
             (f"R{e.sender_id}", e.range_m),
             (f"B{e.sender_id}", math.degrees(e.bearing_rad)),
@@ -167,6 +170,7 @@ class GcsComponent:
             )
             self._tokens -= n
             self.bytes_sent += n
+        self._round_bytes = self.bytes_sent - start
 
     def _refill(self, now_s: float) -> None:
         # at most one second's budget saved up: a quiet spell does not buy a burst

@@ -257,3 +257,43 @@ def _last_companion_status(gcs: Gcs) -> int | None:
 def _topics_now(daemon: Daemon) -> list[dict]:
     daemon.flightlog.flush(daemon.clock())
     return _topics(Path(daemon.log_path), "/command")
+
+
+async def test_a_pilots_takeoff_is_never_overridden(
+    tmp_path: Path,
+    procs: Procs,  # noqa: F811
+) -> None:
+    # flight.arm_and_takeoff = false: the pilot (here a GCS) sets GUIDED, arms and sends
+    # NAV_TAKEOFF; the built-in vehicle lets a setpoint override a take-off, as ArduPilot does,
+    # so the daemon must wait until the take-off is finished before it commands
+    port, gcs_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    procs.vehicle(port, 1, "2,2", "--gcs", f"udpin:127.0.0.1:{gcs_port}")
+    cfg = _config(tmp_path, port, flight={"arm_and_takeoff": False})
+    daemon = Daemon(cfg)
+    run = asyncio.create_task(daemon.run())
+    gcs = Gcs(gcs_port)
+    try:
+        await asyncio.wait_for(daemon.ready.wait(), 30.0)
+        gcs.set_mode("GUIDED")
+        await _until(lambda: daemon.autopilot.mode == "GUIDED", "GUIDED", run)
+        gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(1, 1))
+        await _until(lambda: daemon.autopilot.armed, "armed", run)
+        t_armed = daemon.clock()
+        await asyncio.sleep(1.0)  # armed on the ground in GUIDED: the daemon must not command
+        assert daemon.stats.setpoints == 0
+        gcs.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, 2.0, target=(1, 1))
+        await _until(lambda: daemon.stats.setpoints > 20, "commanding after the take-off", run)
+    finally:
+        gcs.close()
+        daemon.stop("test done")
+        await asyncio.wait_for(run, 30.0)
+    log_path = tmp_path / "flight-1.mcap"
+    cmds, states = _topics(log_path, "/command"), _topics(log_path, "/own_state")
+    first = cmds[0]["t_s"]
+    before = [s for s in states if t_armed < s["t_s"] <= first]
+    # the take-off ran to its end (2 m) before the first setpoint
+    assert before and max(s["height_m"] for s in before) > 1.9, before[-3:]
+    kinds = [e["kind"] for e in _topics(log_path, "/event")]
+    assert "commanding_stopped" not in kinds[: kinds.index("commanding_started")]
+    waits = [e["message"] for e in _topics(log_path, "/event") if e["kind"] == "waiting"]
+    assert "not_airborne" in waits, waits
