@@ -293,9 +293,10 @@ class Daemon:
         """Land, hold or hand back as configured; the link may be gone (the vehicle then
         falls back on its own setpoint timeout).
 
-        handback: if the vehicle is in the guided mode (ours), switch it to its position hold
+        Only a vehicle in the guided mode (ours) is touched: one the pilot took over (another
+        mode) is left alone, whatever the action. handback: switch it to its position hold
         (ArduPilot LOITER, PX4 Hold) and stop streaming; if it refuses, brake to zero velocity
-        in the guided mode instead (it then holds there). Not in the guided mode: left alone.
+        in the guided mode instead (it then holds there).
         """
         ap = self.autopilot
         action = self.cfg.safety.shutdown_action
@@ -307,12 +308,17 @@ class Daemon:
             if self._held_yaw_rad is not None
             else (state.own.yaw_rad if state is not None else 0.0)
         )
+        if state is None or not state.guided:  # the pilot's (or nobody's): never touched
+            mode = state.mode if state is not None else ""
+            self._event("shutdown_action", f"{action} skipped: the vehicle is in {mode or '?'}",
+                        mode=mode)  # fmt: skip
+            return
         try:
             if action == "land":
                 await ap.land()
             elif action == "hold":
                 await ap.send_velocity_ne(0.0, 0.0, yaw)
-            elif state is not None and state.guided:  # handback of a vehicle we command
+            else:  # handback of a vehicle we command
                 try:
                     await ap.hold()
                 except (AutopilotTimeout, CommandRejected) as exc:
