@@ -330,6 +330,8 @@ class SimVehicle:
             return
         if self.setpoint is not None and silent:  # ArduPilot GUIDED stops, stays in GUIDED
             self.setpoint = None
+            if not self.guided:  # a setpoint left over from GUIDED: nothing to stop
+                return
             self.hold_height_m = self.height_m
             self._text(
                 "Guided: velocity command timed out, stopping", mavlink2.MAV_SEVERITY_WARNING

@@ -297,3 +297,46 @@ async def test_a_pilots_takeoff_is_never_overridden(
     assert "commanding_stopped" not in kinds[: kinds.index("commanding_started")]
     waits = [e["message"] for e in _topics(log_path, "/event") if e["kind"] == "waiting"]
     assert "not_airborne" in waits, waits
+
+
+def test_the_vehicles_gcs_port_reports_a_fence_naks_ftp_and_routes(procs: Procs) -> None:  # noqa: F811
+    # what MAVProxy met on connecting: a geofence present and healthy (no "fence breach"), an
+    # answer to its file-transfer request (a NAK, so it falls back to PARAM_REQUEST_LIST)
+    port, gcs_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    procs.vehicle(port, 1, "2,2", "--gcs", f"udpin:127.0.0.1:{gcs_port}")
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{gcs_port}", source_system=255)
+    companion = mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{port}", source_system=1, source_component=191
+    )
+    try:
+        gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        status = gcs.recv_match(type="SYS_STATUS", blocking=True, timeout=10)
+        fence = M.MAV_SYS_STATUS_GEOFENCE
+        assert status.onboard_control_sensors_present & fence
+        assert status.onboard_control_sensors_health & fence
+        open_ro = bytes([7, 0, 0, 4, 12, 0, 0, 0]) + bytes(4) + b"@PARAM/param.pck"
+        gcs.mav.file_transfer_protocol_send(0, 1, 1, list(open_ro.ljust(251, b"\0")))
+        nak = gcs.recv_match(type="FILE_TRANSFER_PROTOCOL", blocking=True, timeout=10)
+        payload = bytes(nak.payload)
+        assert payload[3] == 129 and payload[5] == 4 and payload[12] == 10  # NAK: not found
+        assert int.from_bytes(payload[0:2], "little") == 8  # answers sequence 7
+        # routing: the companion's heartbeat reaches the GCS port; a GCS command to (1, 191)
+        # reaches the companion's port and not the vehicle (it would ACK it)
+        deadline = time.monotonic() + 10
+        seen = None
+        while seen is None and time.monotonic() < deadline:
+            companion.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
+                                         0, 0, M.MAV_STATE_STANDBY)  # fmt: skip
+            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if hb is not None and hb.get_srcComponent() == 191:
+                seen = hb
+        assert seen is not None and seen.type == M.MAV_TYPE_ONBOARD_CONTROLLER
+        gcs.mav.command_long_send(1, 191, MAV_CMD_PAUSE, 0, 0, 0, 0, 0, 0, 0, 0)
+        cmd = companion.recv_match(type="COMMAND_LONG", blocking=True, timeout=10)
+        assert cmd is not None and (cmd.command, cmd.target_component) == (MAV_CMD_PAUSE, 191)
+        assert cmd.get_srcSystem() == 255
+        ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
+        assert ack is None  # the vehicle did not take it for itself
+    finally:
+        gcs.close()
+        companion.close()
