@@ -310,6 +310,24 @@ async def test_no_vehicle_fails_fast_with_a_clear_message(tmp_path):
     assert kinds == ["no_vehicle"]
 
 
+async def test_a_vehicle_without_a_position_is_told_apart_from_no_vehicle(tmp_path):
+    # "autopilot answers" (connect_timeout_s) and "autopilot has a position"
+    # (position_timeout_s) are separate waits with their own message
+    from tests.companion.autopilot.test_mavlink import BootingAutopilot
+
+    port = free_port(socket.SOCK_DGRAM)
+    boot = BootingAutopilot(port)
+    try:
+        cfg = _config(tmp_path, port, autopilot={"connect_timeout_s": 5.0,
+                                                 "position_timeout_s": 1.5})  # fmt: skip
+        with pytest.raises(VehicleNotFoundError, match="reported no position .* within 1.5 s"):
+            await Daemon(cfg).run()
+    finally:
+        boot.close()
+    kinds = [e["kind"] for e in _topics(tmp_path / "flight-1.mcap", "/event")]
+    assert kinds == ["no_position"]
+
+
 def test_fly_without_a_vehicle_exits_3(tmp_path):
     port = free_port(socket.SOCK_DGRAM)
     cfg = write_config(

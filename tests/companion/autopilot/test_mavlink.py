@@ -10,8 +10,11 @@ position-hold mode, reports refusals with the autopilot's result, and notices a 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+import os
 import socket
+import threading
 import time
 
 import pytest
@@ -129,3 +132,53 @@ def test_setpoint_speed_limit_and_rate_come_from_the_options() -> None:
     ap = MavlinkAutopilot("udpout:127.0.0.1:9", max_speed_mps=1.0, setpoint_rate_hz=5.0)
     assert ap.setpoint_rate_hz == 5.0 and ap.max_speed_mps == 1.0
     assert not math.isfinite(ap._setpoint_t)  # nothing commanded yet
+
+
+class BootingAutopilot:
+    """An ArduPilot as it boots: 1 Hz heartbeats, nothing else (a real MAVLink peer on UDP)."""
+
+    def __init__(self, port: int) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self.m = mavutil.mavlink
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=1, source_component=1
+        )
+        self.beating = threading.Event()
+        self.beating.set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            self.conn.recv_match(blocking=True, timeout=0.05)  # learns the client's address
+            if self.beating.is_set() and time.monotonic() >= next_hb:
+                with contextlib.suppress(Exception):  # udpin: nobody to send to yet
+                    self.conn.mav.heartbeat_send(
+                        self.m.MAV_TYPE_QUADROTOR, self.m.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3
+                    )
+                next_hb = time.monotonic() + 1.0
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.conn.close()
+
+
+async def test_a_booting_autopilot_does_not_flap_the_link_and_its_position_wait_says_so() -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    boot = BootingAutopilot(port)
+    try:
+        async with open_autopilot(f"udpout:127.0.0.1:{port}", link_timeout_s=0.5) as ap:
+            with pytest.raises(AutopilotTimeout, match="answers .heartbeats. but reported no pos"):
+                await ap.wait_ready(10.0, state_timeout_s=3.5)
+            # 1 Hz heartbeats and no streams for > 3.5 s: never counted as a lost link
+            assert ap.link_ok and ap.links_lost == 0
+            boot.beating.clear()
+            await ap.wait_link(False, 6.0)  # silent: lost after the boot limit (3 s), not 0.5
+            assert ap.links_lost == 1
+    finally:
+        boot.close()
