@@ -175,6 +175,8 @@ def rss_mb(pid: int) -> float:
 
 #: environment for the daemon (set by main from --numpy / --cold-cache)
 DAEMON_ENV: dict[str, str] = {}
+#: where the daemon writes a cProfile of its whole run (--cprofile), if anywhere
+DAEMON_PROFILE: list[str] = []
 #: when the last `swarmlink fly` was started (monotonic s)
 DAEMON_STARTED_S = [math.nan]
 
@@ -218,8 +220,9 @@ def flying_daemon(prefix: str, **config_sections: dict) -> Iterator[Rig]:
             if daemon_env.get("NUMBA_CACHE_DIR") == "cold":
                 daemon_env["NUMBA_CACHE_DIR"] = str(tmp / "numba-cache")
             DAEMON_STARTED_S[0] = time.monotonic()
+            profile = ["-m", "cProfile", "-o", DAEMON_PROFILE[0]] if DAEMON_PROFILE else []
             daemon = subprocess.Popen(
-                [sys.executable, "-m", "swarmlink", "fly", "--config",
+                [sys.executable, *profile, "-m", "swarmlink", "fly", "--config",
                  str(write_config(cfg, tmp / "drone.toml"))],
                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=daemon_env,
                 start_new_session=True,
@@ -314,7 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--numpy", action="store_true", help="daemon on the numpy reference")
     parser.add_argument("--cold-cache", action="store_true", help="daemon compiles its kernels")
     parser.add_argument("--one-mode", action="store_true", help="skip the other_mode run")
+    parser.add_argument("--cprofile", help="write the daemon's cProfile here (pstats file)")
     args = parser.parse_args(argv)
+    if args.cprofile:
+        DAEMON_PROFILE.append(str(Path(args.cprofile).resolve()))
     if args.numpy:
         DAEMON_ENV["SWARMLINK_NO_NUMBA"] = "1"
     if args.cold_cache:
