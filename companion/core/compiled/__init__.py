@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import tempfile
 import warnings
 from collections.abc import Iterator, Mapping, MutableMapping
@@ -70,8 +71,7 @@ def _load(environ: MutableMapping[str, str]) -> tuple[bool, str]:
     if cache_dir is not None:
         environ["NUMBA_CACHE_DIR"] = cache_dir
     try:
-        import numba  # noqa: F401
-
+        _import_numba_without_scipy()
         from companion.core.compiled import ekf_kernels  # noqa: F401
     except Exception as exc:  # ImportError, or numba refusing to set up its cache
         warnings.warn(
@@ -83,6 +83,33 @@ def _load(environ: MutableMapping[str, str]) -> tuple[bool, str]:
         )
         return False, f"{type(exc).__name__}: {exc}"
     return True, ""
+
+
+@contextlib.contextmanager
+def _scipy_hidden() -> Iterator[None]:
+    """`import scipy` fails inside this block unless scipy is loaded already."""
+    if "scipy" in sys.modules:
+        yield
+        return
+    sys.modules["scipy"] = None  # type: ignore[assignment]  # import scipy -> ImportError
+    try:
+        yield
+    finally:
+        if sys.modules.get("scipy", 0) is None:
+            del sys.modules["scipy"]
+
+
+def _import_numba_without_scipy() -> None:
+    """Import numba; if scipy is not loaded yet, hide it meanwhile.
+
+    numba imports scipy (and scipy.linalg) only to check its version and to offer BLAS-backed
+    `np.linalg`, which no kernel here uses; on a dev machine with the `sim` extra that would put
+    scipy on the daemon's import path (~15 MB, tens of ms). A process that has scipy already
+    (simulator, reports) is left as it is. Compiling or loading a kernel looks for scipy too:
+    `warm_up` hides it the same way.
+    """
+    with _scipy_hidden():
+        import numba  # noqa: F401
 
 
 AVAILABLE, UNAVAILABLE_REASON = _load(os.environ)
@@ -114,5 +141,6 @@ def warm_up() -> bool:
         return False
     from companion.core.compiled import warm
 
-    warm.run()
+    with _scipy_hidden():
+        warm.run()
     return True

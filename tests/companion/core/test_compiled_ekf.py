@@ -186,3 +186,15 @@ def test_fly_warm_up_fills_the_cache_and_says_how_long_it_took():
     assert out.returncode == 0, out.stderr
     backend = "compiled" if compiled.AVAILABLE else "numpy"
     assert out.stdout.startswith(f"warm-up: {backend} core ready in "), out.stdout
+
+
+def test_the_warm_core_does_not_put_scipy_on_the_daemon_import_path():
+    code = (
+        "import sys\n"
+        "from companion.core import compiled\n"
+        "compiled.warm_up()\n"
+        "print('scipy' in sys.modules, 'matplotlib' in sys.modules, compiled.enabled())\n"
+    )
+    out = _child(code, {}, [])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "False", str(compiled.AVAILABLE)]
