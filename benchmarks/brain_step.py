@@ -6,8 +6,10 @@ Inputs are a seeded, realistic mix: every neighbour heard each step with RSSI, e
 each other so that the escape search runs for many drones. Output keys: `single_us_per_drone`,
 `batched_us_per_drone` (per batch size), `speedup` (single / batched, per batch size), `policy`,
 and `hypotheses`: the same with K position hypotheses per neighbour, as ratios to one filter.
-`daemon_form`: one `Brain` (the daemon's form) hearing `--neighbours` neighbours every step
-with RSSI, K = 1 and K = `--hypotheses`, in CPU us per step, on the core's default path
+`daemon_form`: one `Brain` (the daemon's form) hearing `--neighbours` neighbours with RSSI,
+K = 1 and K = `--hypotheses`, in CPU us per step, with every neighbour's message in each step
+(`k*_us`, a 5 Hz control tick) and with one message per step (`k*_per_reception_us`, as the
+daemon steps on each reception: the neighbours take turns), on the core's default path
 (compiled kernels when numba is there: `backend`) and on the numpy reference in the same run
 (`numpy_us`, `compiled_vs_numpy`). `calibration_loop_ms` is the CPU time of a fixed pure-Python
 loop (10^6 additions; ~40-50 ms on an idle core of this class): divide by it to compare runs
@@ -98,14 +100,14 @@ def _time_single(params: BrainParams) -> float:
     return best / (STEPS * N)
 
 
-def _daemon_inputs(n_nb: int, steps: int = 100):
+def _daemon_inputs(n_nb: int, steps: int = 100, per_reception: bool = False):
     rng = np.random.default_rng(1)
     out = []
     for k in range(steps):
-        t = 0.2 * k
+        t = 0.2 * k / (n_nb if per_reception else 1)
         own = OwnState(t, *rng.normal(0, 0.3, 2), rng.uniform(-3, 3), 1.0, *rng.uniform(1, 3, 2))
         recs = []
-        for j in range(1, n_nb + 1):
+        for j in [k % n_nb + 1] if per_reception else range(1, n_nb + 1):
             d = rng.uniform(0.3, 3.0)
             msg = NeighbourMessage(j, k + 1, *rng.normal(0, 0.3, 2), rng.uniform(-3, 3), 1.0)
             recs.append(Reception(msg, t, float(-63 - 20 * np.log10(d) + rng.normal(0, 5))))
@@ -137,18 +139,21 @@ def _calibration_ms() -> float:
 
 
 def _daemon_form(args, params: BrainParams) -> dict:
-    inputs = _daemon_inputs(args.neighbours)
     n_slots = max(params.n_slots, args.neighbours)
     out = {"neighbours": args.neighbours, "backend": "compiled" if compiled.enabled() else "numpy"}
-    for k in (1, args.hypotheses):
-        p = replace(params, hypotheses=k, n_slots=n_slots)
-        _time_daemon_form(p, inputs[:3])  # compile or load the kernels outside the timing
-        fast = _time_daemon_form(p, inputs)
-        with compiled.use_numpy():
-            ref = _time_daemon_form(p, inputs)
-        out[f"k{k}_us"] = round(fast * 1e6, 1)
-        out[f"k{k}_numpy_us"] = round(ref * 1e6, 1)
-        out[f"k{k}_compiled_vs_numpy"] = round(ref / fast, 1)
+    for mode, inputs in (
+        ("", _daemon_inputs(args.neighbours)),
+        ("_per_reception", _daemon_inputs(args.neighbours, 300, per_reception=True)),
+    ):
+        for k in (1, args.hypotheses):
+            p = replace(params, hypotheses=k, n_slots=n_slots)
+            _time_daemon_form(p, inputs[:3])  # compile or load the kernels outside the timing
+            fast = _time_daemon_form(p, inputs)
+            with compiled.use_numpy():
+                ref = _time_daemon_form(p, inputs)
+            out[f"k{k}{mode}_us"] = round(fast * 1e6, 1)
+            out[f"k{k}{mode}_numpy_us"] = round(ref * 1e6, 1)
+            out[f"k{k}{mode}_compiled_vs_numpy"] = round(ref / fast, 1)
     return out
 
 

@@ -728,15 +728,16 @@ def _reception_arrays(by_slot: dict[int, Reception], n_slots: int) -> ReceptionA
     received = np.zeros(n_slots, dtype=bool)
     seq = np.zeros(n_slots, dtype=np.int64)
     nan = math.nan
-    rows = [[0.0, 0.0, 0.0, 0.0, 0.0, nan, nan] for _ in range(n_slots)]
+    cols = [[0.0] * n_slots for _ in range(5)] + [[nan] * n_slots for _ in range(2)]
     for s, r in by_slot.items():
         m = r.message
         received[s] = True
         seq[s] = m.seq
-        rssi, rng = r.rssi_dbm, r.range_m
-        rows[s] = [
-            m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s,
-            nan if rssi is None else rssi, nan if rng is None else rng,
-        ]  # fmt: skip
-    f = np.array(rows, dtype=float).T  # vx, vy, yaw, height, rx time, rssi, range
+        cols[0][s], cols[1][s], cols[2][s] = m.vx_body_mps, m.vy_body_mps, m.yaw_rad
+        cols[3][s], cols[4][s] = m.height_m, r.rx_time_s
+        if r.rssi_dbm is not None:
+            cols[5][s] = r.rssi_dbm
+        if r.range_m is not None:
+            cols[6][s] = r.range_m
+    f = np.array(cols, dtype=float)  # vx, vy, yaw, height, rx time, rssi, range: contiguous rows
     return ReceptionArrays(received, seq, *f)

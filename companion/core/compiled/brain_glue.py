@@ -126,11 +126,9 @@ def ingest(params, state, own, rx):
         hll = state.hll.reshape(n, K).copy()
     else:
         hx, hP, hll = _NO_H, _NO_HP, _NO_HLL
-    accepted = np.empty(n, dtype=bool)
-    ignored = np.empty(n, dtype=bool)
-    created = np.empty(n, dtype=bool)
+    flags = np.empty((4, n), dtype=bool)  # one allocation, four contiguous rows
+    accepted, ignored, created, reset = flags
     n_gated = np.empty(n, dtype=np.int64)
-    reset = np.empty(n, dtype=bool)
     bk.ingest(
         c.ingest_pars, c.own_var, c.q, c.centre, K, params.init_guess == "one_metre", c.turns,
         x, P, active, last_rx, last_seq, direction, hx, hP, hll,
