@@ -663,7 +663,8 @@ class Brain:
             by_slot = {s: i for i, s in self._slot_of.items()}
             created += [by_slot[s] for s in np.flatnonzero(ing["created"])]
         # a sender whose first message was dropped holds no slot
-        for sid in [i for i, s in self._slot_of.items() if not state.active[s]]:
+        active = state.active.tolist()
+        for sid in [i for i, s in self._slot_of.items() if not active[s]]:
             del self._slot_of[sid]
 
         state, cmd, rule, dec = decide_step(p, state, t_s, own_a)
@@ -672,12 +673,13 @@ class Brain:
         rel_pos, rel_vel = dec["rel_pos_body_m"].tolist(), dec["rel_vel_body_mps"].tolist()
         rng_m, bearing = dec["range_m"].tolist(), dec["bearing_rad"].tolist()
         alpha, last_rx = dec["cone_alpha_rad"].tolist(), state.last_rx_s.tolist()
+        x_all, P_all = state.x.copy(), state.P.copy()  # the diagnostics' own copy (two, not 2 S)
         neighbours = tuple(
             NeighbourDiagnostics(
                 sender_id=sid,
                 slot=s,
-                x=state.x[s].copy(),
-                P=state.P[s].copy(),
+                x=x_all[s],
+                P=P_all[s],
                 rel_pos_body_m=(rel_pos[s][0], rel_pos[s][1]),
                 rel_vel_body_mps=(rel_vel[s][0], rel_vel[s][1]),
                 range_m=rng_m[s],
