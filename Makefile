@@ -23,6 +23,7 @@ format: setup
 
 test: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/swarmlink fly --warm-up  # compile the numba kernels once, not in each daemon test
 	$(PY) -m pytest
 
 demo: setup
