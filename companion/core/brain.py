@@ -663,7 +663,8 @@ class Brain:
             by_slot = {s: i for i, s in self._slot_of.items()}
             created += [by_slot[s] for s in np.flatnonzero(ing["created"])]
         # a sender whose first message was dropped holds no slot
-        for sid in [i for i, s in self._slot_of.items() if not state.active[s]]:
+        active = state.active.tolist()
+        for sid in [i for i, s in self._slot_of.items() if not active[s]]:
             del self._slot_of[sid]
 
         state, cmd, rule, dec = decide_step(p, state, t_s, own_a)
@@ -672,12 +673,13 @@ class Brain:
         rel_pos, rel_vel = dec["rel_pos_body_m"].tolist(), dec["rel_vel_body_mps"].tolist()
         rng_m, bearing = dec["range_m"].tolist(), dec["bearing_rad"].tolist()
         alpha, last_rx = dec["cone_alpha_rad"].tolist(), state.last_rx_s.tolist()
+        x_all, P_all = state.x.copy(), state.P.copy()  # the diagnostics' own copy (two, not 2 S)
         neighbours = tuple(
             NeighbourDiagnostics(
                 sender_id=sid,
                 slot=s,
-                x=state.x[s].copy(),
-                P=state.P[s].copy(),
+                x=x_all[s],
+                P=P_all[s],
                 rel_pos_body_m=(rel_pos[s][0], rel_pos[s][1]),
                 rel_vel_body_mps=(rel_vel[s][0], rel_vel[s][1]),
                 range_m=rng_m[s],
@@ -728,15 +730,16 @@ def _reception_arrays(by_slot: dict[int, Reception], n_slots: int) -> ReceptionA
     received = np.zeros(n_slots, dtype=bool)
     seq = np.zeros(n_slots, dtype=np.int64)
     nan = math.nan
-    rows = [[0.0, 0.0, 0.0, 0.0, 0.0, nan, nan] for _ in range(n_slots)]
+    cols = [[0.0] * n_slots for _ in range(5)] + [[nan] * n_slots for _ in range(2)]
     for s, r in by_slot.items():
         m = r.message
         received[s] = True
         seq[s] = m.seq
-        rssi, rng = r.rssi_dbm, r.range_m
-        rows[s] = [
-            m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s,
-            nan if rssi is None else rssi, nan if rng is None else rng,
-        ]  # fmt: skip
-    f = np.array(rows, dtype=float).T  # vx, vy, yaw, height, rx time, rssi, range
+        cols[0][s], cols[1][s], cols[2][s] = m.vx_body_mps, m.vy_body_mps, m.yaw_rad
+        cols[3][s], cols[4][s] = m.height_m, r.rx_time_s
+        if r.rssi_dbm is not None:
+            cols[5][s] = r.rssi_dbm
+        if r.range_m is not None:
+            cols[6][s] = r.range_m
+    f = np.array(cols, dtype=float)  # vx, vy, yaw, height, rx time, rssi, range: contiguous rows
     return ReceptionArrays(received, seq, *f)
