@@ -311,7 +311,8 @@ def ingest(
     if compiled.enabled():
         from companion.core.compiled import brain_glue
 
-        return brain_glue.ingest(params, state, own, rx)
+        if brain_glue.supported(params):
+            return brain_glue.ingest(params, state, own, rx)
     models = params.models
     shape = state.active.shape
     received = np.broadcast_to(np.asarray(rx.received, dtype=bool), shape)

@@ -29,6 +29,19 @@ class _Consts(NamedTuple):
 _CONSTS: dict[int, tuple[object, _Consts]] = {}
 
 
+def supported(params) -> bool:
+    """Do the kernels implement these models? (Exact types: a subclass may change the maths.)"""
+    from companion.core.models import OwnStateModel, ProcessModel, RssiModel, UwbRangeModel
+
+    m = params.models
+    return (
+        type(m.own) is OwnStateModel
+        and type(m.rssi) is RssiModel
+        and type(m.uwb) is UwbRangeModel
+        and type(m.process) is ProcessModel
+    )
+
+
 def _consts(params) -> _Consts:
     """The kernels' constant arrays for one (frozen) BrainParams, built once."""
     hit = _CONSTS.get(id(params))

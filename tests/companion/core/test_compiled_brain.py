@@ -199,3 +199,26 @@ def test_batched_brain_compiled_equals_numpy(gate):
             fast.select([0, 2, 3, 5])
             ref.select([0, 2, 3, 5])
             r = 4
+
+
+def test_models_the_kernels_do_not_know_take_the_numpy_path():
+    from companion.core.compiled import brain_glue
+    from companion.core.models import Models, RssiModel
+
+    class Louder(RssiModel):
+        def linearise(self, x):
+            lin = super().linearise(x)
+            return lin._replace(h=lin.h + 6.0)
+
+    params = replace(BASE, models=Models(rssi=Louder()))
+    assert brain_glue.supported(BASE) and not brain_glue.supported(params)
+    fast, ref = Brain(params, 0), Brain(params, 0)
+    for t, own, recs in _encounter(4, steps=30):
+        ref.state, ref._slot_of = fast.state, dict(fast._slot_of)
+        cmd, _ = fast.step(t, own, recs)
+        with compiled.use_numpy():
+            cmd_ref, _ = ref.step(t, own, recs)
+        assert cmd.rule == cmd_ref.rule
+        np.testing.assert_allclose(cmd.vx_body_mps, cmd_ref.vx_body_mps, rtol=0, atol=1e-9)
+        # the Louder model's 6 dB would show far above 1e-9 had a kernel run it as RssiModel
+        np.testing.assert_allclose(fast.state.x, ref.state.x, rtol=0, atol=1e-9)
