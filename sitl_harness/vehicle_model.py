@@ -2,9 +2,10 @@
 
 `SimVehicle` is what `swarmlink vehicle` (sitl_harness/vehicle.py) puts on the wire: it decides
 like ArduPilot Copter or PX4 would (which modes arm, what take-off needs, how long a setpoint
-lasts) and steps `sitl_harness.dynamics.step` for the horizontal motion, with a first-order
-height loop and a rate-limited yaw. Time comes in as arguments, so tests run it on a simulated
-clock. Command methods return the MAV_RESULT the autopilot would answer.
+lasts) and flies `sitl_harness.dynamics.Dynamics` for the horizontal motion (the ArduPilot
+flavour the model fitted to ArduPilot SITL's GUIDED steps, PX4 the first-order lag), with a
+first-order height loop and a rate-limited yaw. Time comes in as arguments, so tests run it on a
+simulated clock. Command methods return the MAV_RESULT the autopilot would answer.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from companion.autopilot.codec import mavlink2
 from companion.autopilot.connection import Endpoint
 from companion.autopilot.signing import MavlinkSigning
 from companion.core.frames import body_to_ne, wrap_angle
-from sitl_harness.dynamics import MulticopterParams, step
+from sitl_harness.dynamics import Dynamics, DynamicsName, GuidedParams, MulticopterParams
 from sitl_harness.errors import ParameterError
 
 log = logging.getLogger(__name__)
@@ -90,7 +91,10 @@ class VehicleConfig:
     swarm: str | None = None
     zenoh: str | None = None
     truth_rate_hz: float = 20.0
-    params: MulticopterParams = field(default_factory=MulticopterParams)
+    params: MulticopterParams = field(default_factory=MulticopterParams)  #: "paper" dynamics
+    guided: GuidedParams = field(default_factory=GuidedParams)  #: "ardupilot" dynamics
+    #: horizontal vehicle model; None: by flavour (ardupilot: "ardupilot", px4: "paper")
+    dynamics: DynamicsName | None = None
     signing: MavlinkSigning | None = None  #: MAVLink 2 signing (key, unsigned refused or not)
 
     def __post_init__(self) -> None:
@@ -125,9 +129,9 @@ class SimVehicle:
         self.cfg = cfg
         self.flavour = cfg.flavour
         self.boot_s = now_s
-        self.pos_ne = np.array(cfg.home_ne_m, dtype=float)
-        self.vel_ne = np.zeros(2)
-        self.accel_ne = np.zeros(2)
+        name = cfg.dynamics or ("ardupilot" if cfg.flavour == "ardupilot" else "paper")
+        self.dynamics = Dynamics(name, paper=cfg.params, guided=cfg.guided)
+        self.dynamics.start(np.array(cfg.home_ne_m, dtype=float), np.zeros(2))
         self.height_m = 0.0
         self.vz_up = 0.0
         self.yaw_rad = float(wrap_angle(cfg.yaw_rad))
@@ -149,6 +153,18 @@ class SimVehicle:
         """Setpoint silence the flavour tolerates (ArduPilot stops, PX4 leaves OFFBOARD)."""
         name = "GUID_TIMEOUT" if self.flavour == "ardupilot" else "COM_OF_LOSS_T"
         return self.params[name]
+
+    @property
+    def pos_ne(self) -> np.ndarray:
+        return self.dynamics.pos_ne_m
+
+    @property
+    def vel_ne(self) -> np.ndarray:
+        return self.dynamics.vel_ne_mps
+
+    @property
+    def accel_ne(self) -> np.ndarray:
+        return self.dynamics.accel_ne_mps2
 
     # -- status -----------------------------------------------------------------------------
 
@@ -298,10 +314,8 @@ class SimVehicle:
         cmd_ne, vz_cmd, yaw_target, yaw_rate = self._commands(now_s)
         if not self.airborne and vz_cmd <= 0:
             cmd_ne = np.zeros(2)
-            self.vel_ne = np.zeros(2)
-        old_vel = self.vel_ne
-        self.pos_ne, self.vel_ne = step(self.pos_ne, self.vel_ne, cmd_ne, dt_s, self.cfg.params)
-        self.accel_ne = (self.vel_ne - old_vel) / dt_s
+            self.dynamics.stop()
+        self.dynamics.advance(cmd_ne, dt_s)
         gain = 1.0 - math.exp(-dt_s / TAU_VERTICAL_S)
         self.vz_up += (vz_cmd - self.vz_up) * gain
         self.height_m += self.vz_up * dt_s

@@ -13,7 +13,7 @@ Every control tick (`control_dt_s`, 0.1 s = 10 Hz by default, the daemon's rate)
      what arrived;
   4. the command (body frame) is turned into north-east with the same measured yaw, as the daemon
      does before sending LOCAL_NED setpoints, and the multicopter dynamics
-     (`sitl_harness.dynamics`) fly it for one tick;
+     (`sitl_harness.dynamics`, "ardupilot" or "paper") fly it for one tick;
   5. contact (centres closer than one diameter, checked along the whole step) ends a run; so does
      its time limit. Finished runs are dropped from the batch and cost nothing afterwards.
 
@@ -59,8 +59,11 @@ class SimParams:
     yaw_rad: tuple[float, ...] = (0.0,)  #: heading per drone (cycled); paper: 0 for all
     yaw_rate_radps: tuple[float, ...] = (0.0,)  #: heading rate per drone (cycled)
     start_inset_m: float = 0.25  #: start this far inside the arena corners
-    tau_s: float = dynamics.MulticopterParams().tau_s  #: velocity time constant of the vehicle
-    max_accel_mps2: float = dynamics.MulticopterParams().max_accel_mps2
+    tau_s: float = dynamics.MulticopterParams().tau_s  #: "paper": velocity time constant
+    max_accel_mps2: float = dynamics.MulticopterParams().max_accel_mps2  #: "paper": accel limit
+    #: vehicle model (`sitl_harness.dynamics`): "ardupilot" = fitted to ArduPilot SITL's GUIDED
+    #: velocity steps; "paper" = the first-order lag above (the paper campaign's, bit for bit)
+    dynamics: str = "ardupilot"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "yaw_rad", tuple(float(v) for v in _as_tuple(self.yaw_rad)))
@@ -76,6 +79,10 @@ class SimParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ParameterError(f"sim parameter {name}={v!r} must be >= 0")
+        if self.dynamics not in dynamics.DYNAMICS_NAMES:
+            raise ParameterError(
+                f"sim parameter dynamics={self.dynamics!r} must be one of {dynamics.DYNAMICS_NAMES}"
+            )
         if not self.yaw_rad or not self.yaw_rate_radps:
             raise ParameterError("sim parameters yaw_rad and yaw_rate_radps need >= 1 value")
         ratio = self.message_period_s / self.control_dt_s
@@ -334,6 +341,7 @@ def simulate(
     dt, p_msg, n_ticks = sim.control_dt_s, sim.ticks_per_message, sim.n_ticks
     arena = cell.arena
     mc = dynamics.MulticopterParams(tau_s=sim.tau_s, max_accel_mps2=sim.max_accel_mps2)
+    dyn = dynamics.Dynamics(sim.dynamics, paper=mc)  # type: ignore[arg-type]
     decider = (decider_factory or BrainDecider)(cell, r_total)
 
     # state of the active runs; `active` maps batch rows to run indices
@@ -343,6 +351,7 @@ def simulate(
     centre_dir = arena.centre_ne_m - pos
     centre_dir /= np.linalg.norm(centre_dir, axis=-1, keepdims=True)
     vel = float(decider.v_nominal_mps) * centre_dir  # already flying towards the centre
+    dyn.start(pos, vel)
     yaw0 = np.resize(np.asarray(sim.yaw_rad), n)
     yaw_rate = np.resize(np.asarray(sim.yaw_rate_radps), n)
     height = np.full(n, sim.height_m)
@@ -452,7 +461,8 @@ def simulate(
         cmd_ne = np.stack(
             [c_m * cmd[..., 0] - s_m * cmd[..., 1], s_m * cmd[..., 0] + c_m * cmd[..., 1]], axis=-1
         )
-        new_pos, vel = dynamics.step(pos, vel, cmd_ne, dt, mc)
+        dyn.advance(cmd_ne, dt)
+        new_pos, vel = dyn.pos_ne_m, dyn.vel_ne_mps
 
         # 5. contact anywhere along the step ends a run
         rel0, rel1 = pos[:, ju] - pos[:, iu], new_pos[:, ju] - new_pos[:, iu]
@@ -470,4 +480,5 @@ def simulate(
             rows = active
             noise.drop(keep)
             decider.drop(keep)
+            dyn.select(keep)
     return [r for r in results if r is not None]

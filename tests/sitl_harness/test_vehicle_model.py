@@ -59,7 +59,8 @@ def test_ardupilot_guided_velocity_is_followed_then_stops_3s_after_the_last_setp
     for _ in range(50):  # 2 s of 1 m/s north at 25 Hz setpoints
         v.setpoint_local_ned(_sp(1.0, 0.0), t)
         t = _fly(v, t, DT)
-    assert v.vel_ne == pytest.approx([1.0, 0.0], abs=0.02)
+    # ArduPilot SITL itself reads 0.955 m/s 2 s into a 1 m/s step (its dynamics are fitted)
+    assert v.vel_ne == pytest.approx([1.0, 0.0], abs=0.05)
     t = _fly(v, t, 2.8)  # still inside the 3 s timeout: keeps going
     assert v.vel_ne[0] > 0.95
     t = _fly(v, t, 2.5)
@@ -176,3 +177,18 @@ def test_setpoint_timeouts_follow_the_flavours_parameters() -> None:
     assert v.setpoint is not None
     _fly(v, t, 0.4)
     assert v.setpoint is None and v.mode == "GUIDED"
+
+
+def test_flavours_fly_their_own_dynamics() -> None:
+    # ArduPilot: the model fitted to ArduPilot SITL (a dead time, then a slower rise); PX4 keeps
+    # the first-order lag; either may be chosen explicitly
+    ardu, t_a = _airborne("ardupilot")
+    px4, t_p = _airborne("px4")
+    assert ardu.dynamics.name == "ardupilot" and px4.dynamics.name == "paper"
+    for _ in range(4):  # 0.16 s of a 1 m/s north setpoint
+        ardu.setpoint_local_ned(_sp(1.0, 0.0), t_a)
+        px4.setpoint_local_ned(_sp(1.0, 0.0), t_p)
+        t_a, t_p = _fly(ardu, t_a, DT), _fly(px4, t_p, DT)
+    assert ardu.vel_ne[0] < 0.05 < 0.2 < px4.vel_ne[0]
+    cfg = VehicleConfig("px4", parse_endpoint("udpin:127.0.0.1:1"), 1, dynamics="ardupilot")
+    assert SimVehicle(cfg, 0.0).dynamics.name == "ardupilot"

@@ -107,3 +107,56 @@ def test_bad_cells_refused():
         Cell(4.0, 0.1, 5)
     with pytest.raises(ParameterError, match="arena_side_m"):
         Cell(0.4, 0.1, 2)
+
+
+# Recorded with the simulator before the ArduPilot-fitted dynamics existed (commit 7673f65):
+# (seed, flight time, bearing RMSE, decisions) for config 11 with 3 MAVs and a 2 m arena of
+# 0.3 m MAVs with 2, 60 s. `dynamics = "paper"` must give them bit for bit (rounded to 1e-9 for
+# printing only), and configs/campaigns/paper.toml must choose it.
+PAPER_GOLDEN = {
+    (4.0, 0.5, 3): [
+        (1, 60.0, 0.872102512, 1803),
+        (2, 30.886085846, 0.871387495, 927),
+        (3, 9.956965638, 1.114128814, 300),
+        (4, 12.98183779, 1.260310609, 390),
+        (5, 60.0, 0.587296747, 1803),
+        (6, 37.939266605, 0.772700734, 1140),
+    ],
+    (2.0, 0.3, 2): [
+        (1, 5.421092312, 1.647948932, 110),
+        (2, 60.0, 0.725712002, 1202),
+        (3, 5.295752895, 1.160298218, 106),
+        (4, 32.327583884, 0.980244104, 648),
+        (5, 60.0, 0.674198956, 1202),
+        (6, 60.0, 0.573991075, 1202),
+    ],
+}
+
+
+@pytest.mark.parametrize("key", list(PAPER_GOLDEN))
+def test_paper_dynamics_reproduce_the_recorded_paper_runs(key):
+    side, diameter, n = key
+    cell = Cell(side, diameter, n, sim=SimParams(duration_s=60.0, dynamics="paper"))
+    got = [
+        (
+            m["seed"],
+            round(m["flight_time_s"], 9),
+            round(m["bearing_rmse_rad"], 9),
+            sum(m["rule_counts"].values()),
+        )
+        for m in simulate(cell, [1, 2, 3, 4, 5, 6])
+    ]
+    assert got == PAPER_GOLDEN[key]
+
+
+def test_paper_campaign_flies_the_paper_dynamics_and_the_default_is_ardupilots():
+    from pathlib import Path
+
+    from sitl_harness.batch.campaign_file import load_campaign
+
+    root = Path(__file__).resolve().parents[3]
+    paper = load_campaign(root / "configs" / "campaigns" / "paper.toml")
+    assert {t.cell.sim.dynamics for t in paper.tasks} == {"paper"}
+    assert SimParams().dynamics == "ardupilot"
+    with pytest.raises(ParameterError, match="dynamics"):
+        SimParams(dynamics="px5")
