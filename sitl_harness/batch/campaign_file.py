@@ -4,7 +4,8 @@ expands into and the seed of every run, checked before anything is simulated.
 The file (see configs/campaigns/paper.toml for a documented example)::
 
     [campaign]   name, seed, runs, team_sizes, baseline (the variant z-tests compare against)
-    [[configs]]  id, arena_side_m, diameter_m, note
+    [[configs]]  id, arena_side_m, diameter_m, note, team_sizes (only these; e.g. an arena
+                 sized for one team size)
     [defaults]   sim = {...}, channel = {...}, brain = {...}   (for every variant)
     [variants.NAME]  description, avoidance, configs, team_sizes, runs, compare_to,
                      optional (run only when named with --variants),
@@ -50,6 +51,7 @@ class ConfigEntry(_Strict):
     arena_side_m: PositiveFloat
     diameter_m: PositiveFloat
     note: str = ""
+    team_sizes: list[PositiveInt] | None = None  #: None: every team size; else only these
 
 
 class Overrides(_Strict):
@@ -184,6 +186,8 @@ def load_campaign(path: str | Path, variants: Sequence[str] | None = None) -> Ca
                 raise CampaignConfigError(f"{where}.configs: no configuration with id {cid}")
             c = configs[cid]
             for m in v.team_sizes or spec.campaign.team_sizes:
+                if c.team_sizes is not None and m not in c.team_sizes:
+                    continue
                 try:
                     cell = Cell(c.arena_side_m, c.diameter_m, m, v.avoidance, sim, channel, brain)
                     validate_brain_overrides(cell)

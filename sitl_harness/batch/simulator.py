@@ -36,11 +36,12 @@ from numpy.typing import NDArray
 from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
 from companion.core.cones import ConeParams
 from companion.core.task import Arena, TaskParams
-from sitl_harness import dynamics
+from sitl_harness import dynamics, layouts
 from sitl_harness.channel import ChannelParams, LinkNoise, draw_link_noise, sample_links
 from sitl_harness.errors import ParameterError
 from sitl_harness.metrics import SquareArena, run_metrics, segment_min_distance_m
 
+MAX_TEAM_SIZE = 32  #: largest team a cell may hold
 NOISE_BLOCK_TICKS = 64  #: ticks of noise drawn per run at a time
 PROGRESS_EVERY_TICKS = 100  #: how often `simulate` reports its simulated time
 
@@ -118,12 +119,20 @@ class Cell:
     brain: dict[str, Any] = field(default_factory=dict)  #: BrainParams overrides
 
     def __post_init__(self) -> None:
-        if not 1 <= self.team_size <= 4:
-            raise ParameterError(f"team_size={self.team_size} must be 1..4 (one per corner)")
+        if not 1 <= self.team_size <= MAX_TEAM_SIZE:
+            raise ParameterError(f"team_size={self.team_size} must be 1..{MAX_TEAM_SIZE}")
         if not (self.diameter_m > 0 and self.arena_side_m > 2 * self.sim.start_inset_m):
             raise ParameterError(
                 f"need diameter_m > 0 and arena_side_m > 2 start_inset_m, got "
                 f"{self.diameter_m}, {self.arena_side_m}"
+            )
+        spacing = layouts.min_start_spacing_m(
+            self.team_size, self.arena_side_m, self.sim.start_inset_m
+        )
+        if spacing <= self.diameter_m:
+            raise ParameterError(
+                f"{self.team_size} MAVs of {self.diameter_m} m do not fit on the border of a "
+                f"{self.arena_side_m} m arena (starts {spacing:.2f} m apart): use a larger arena"
             )
 
     @property
@@ -131,11 +140,11 @@ class Cell:
         return SquareArena(self.arena_side_m)
 
     def start_positions_ne_m(self) -> NDArray[np.float64]:
-        """Drone k starts at corner k of (south-west, north-east, south-east, north-west), inset:
-        two drones face each other across the diagonal, three converge from three corners."""
-        s, d = self.arena_side_m, self.sim.start_inset_m
-        corners = np.array([[d, d], [s - d, s - d], [d, s - d], [s - d, d]])
-        return corners[: self.team_size]
+        """`sitl_harness.layouts`: up to 4 drones at the paper's corners (drone k at corner k of
+        SW, NE, SE, NW, inset), larger teams evenly along the inset border."""
+        return layouts.start_positions_ne_m(
+            self.team_size, self.arena_side_m, self.sim.start_inset_m
+        )
 
 
 def resolved(cell: Cell) -> dict[str, Any]:

@@ -104,7 +104,9 @@ def test_bad_sim_parameters_are_named(kwargs, name):
 
 def test_bad_cells_refused():
     with pytest.raises(ParameterError, match="team_size"):
-        Cell(4.0, 0.1, 5)
+        Cell(4.0, 0.1, 33)
+    with pytest.raises(ParameterError, match="do not fit"):
+        Cell(2.0, 0.5, 12)  # 12 starts 0.5 m apart on a 2 m arena's border
     with pytest.raises(ParameterError, match="arena_side_m"):
         Cell(0.4, 0.1, 2)
 
@@ -160,3 +162,33 @@ def test_paper_campaign_flies_the_paper_dynamics_and_the_default_is_ardupilots()
     assert SimParams().dynamics == "ardupilot"
     with pytest.raises(ParameterError, match="dynamics"):
         SimParams(dynamics="px5")
+
+
+def test_teams_of_five_to_twelve_start_on_the_border_and_fly():
+    # 12 MAVs of 0.5 m at config 11's density (8 m arena): no avoidance, the wall rule only, all
+    # heading for the centre: they collide there, later than the 3-MAV corner start would
+    cell = Cell(8.0, 0.5, 12, avoidance=False, sim=SimParams(duration_s=30.0))
+    start = cell.start_positions_ne_m()
+    assert start.shape == (12, 2)
+    (m,) = simulate(cell, [3])
+    assert m["collided"] and 2.0 < m["flight_time_s"] < 10.0
+    flown = Cell(8.0, 0.5, 12, sim=SimParams(duration_s=5.0))
+    (m,) = simulate(flown, [3], with_series=True)
+    assert np.allclose(m["pos_ne_m"][0], start)
+    assert len(m["pairs"]) == 12 * 11
+
+
+def test_teams_campaign_keeps_the_papers_densities():
+    from pathlib import Path
+
+    from sitl_harness.batch.campaign_file import load_campaign
+
+    root = Path(__file__).resolve().parents[3]
+    teams = load_campaign(root / "configs" / "campaigns" / "teams.toml")
+    cells = {(t.config, t.team_size): t.cell for t in teams.tasks if t.variant == "avoidance"}
+    assert sorted({n for _, n in cells}) == [2, 3, 5, 8, 12]
+    for (config, n), cell in cells.items():
+        assert config % 100 == n  # each configuration holds only its own team size
+        density = n * (cell.diameter_m / 2) ** 2 / cell.arena_side_m**2
+        paper = 3 * (cell.diameter_m / 2) ** 2 / 4.0**2  # 3 MAVs in the paper's 4 m arena
+        assert density == pytest.approx(paper, rel=1e-4)
