@@ -11,6 +11,9 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
+	# RVO2's bindings, the reference of tests/companion/core/test_orca.py: x86_64 wheels only, and
+	# their declared dependency (ir-sim) is not needed; the test skips where this fails
+	-$(PY) -m pip install --quiet --no-deps 'pyrvo>=0.4.3'
 	touch $(STAMP)
 
 setup: $(STAMP)

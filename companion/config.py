@@ -314,7 +314,7 @@ class TaskConfig(_Section):
 
     nominal_speed_mps: float = Field(0.5, gt=0, le=10)
     safe_distance_m: float = Field(0.25, ge=0, le=100, description="d_safe of rule M1")
-    policy: Literal["paper", "combined"] = "paper"
+    policy: Literal["paper", "combined", "orca"] = "paper"
     avoidance: bool = Field(
         True, description="false: estimate neighbours but never steer away (a baseline)"
     )

@@ -48,6 +48,8 @@ from companion.core import ekf
 from companion.core.cones import ConeParams, Cones, expansion_angle_rad
 from companion.core.frames import ne_to_body
 from companion.core.models import Models
+from companion.core.orca import OrcaParams
+from companion.core.orca_task import decide_orca
 from companion.core.state import N_STATE, VX_I, VX_JRI, Z_I, Z_J, X, Y
 from companion.core.task import TaskParams, decide, towards_centre_ne
 from companion.core.types import OwnState, Reception, Rule, VelocityCommand
@@ -78,6 +80,7 @@ class BrainParams:
     init_position_sd_m: float = 5.0
     cones: ConeParams = field(default_factory=ConeParams)
     task: TaskParams = field(default_factory=TaskParams)
+    orca: OrcaParams = field(default_factory=OrcaParams)  #: with task.policy = "orca"
     n_slots: int = 8
     silence_timeout_s: float = 2.0
     max_command_speed_mps: float = 2.0
@@ -500,7 +503,14 @@ def decide_step(
     cones = Cones(rel_vel, np.arctan2(rel_pos[..., 1], rel_pos[..., 0]), 0.5 * alpha, state.active)
     pos_ne = np.stack([north, east], axis=-1)
     prev_dir = _command_direction_ne(params, state, pos_ne)
-    out = decide(params.task, cp, cones, np.stack([vx, vy], -1), pos_ne, yaw, prev_dir)
+    own_vel = np.stack([vx, vy], -1)
+    if params.task.policy == "orca":  # reciprocal velocity obstacles instead of the cones
+        out = decide_orca(
+            params.task, params.orca, 2 * cp.radius_m, rel_pos, rel_vel, state.active, own_vel,
+            pos_ne, yaw, prev_dir,
+        )  # fmt: skip
+    else:
+        out = decide(params.task, cp, cones, own_vel, pos_ne, yaw, prev_dir)
     cmd = out.command_body_mps
     speed = np.hypot(cmd[..., 0], cmd[..., 1])[..., None]
     limit = params.max_command_speed_mps

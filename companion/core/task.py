@@ -14,6 +14,9 @@ Policies (`TaskParams.policy`):
   If none, FALLBACK: the first clockwise wall-respecting candidate that lies in the fewest
   cones (stop only if no candidate respects the walls). The walls stay hard: dropping the wall
   constraint instead avoids more drones but flies them out of the arena, by metres.
+- "orca": not cones but reciprocal velocity obstacles (`companion.core.orca_task.decide_orca`,
+  which the Brain calls instead of `decide`): the nominal command of "paper" without cones is
+  ORCA's preferred velocity; borders within `d_safe_m` are hard constraints.
 
 Frames: the arena, positions, the stored command direction and wall normals are local
 north-east; cones, own velocity and the returned command are body frame (x fwd, y right).
@@ -45,8 +48,8 @@ from companion.core.cones import (
 )
 from companion.core.types import Rule
 
-Policy = Literal["paper", "combined"]
-POLICIES: tuple[str, ...] = ("paper", "combined")
+Policy = Literal["paper", "combined", "orca"]
+POLICIES: tuple[str, ...] = ("paper", "combined", "orca")
 
 
 @dataclass(frozen=True)
@@ -257,6 +260,8 @@ def decide(
     (the rest of the batch costs nothing there); the result is the same as searching for
     everyone.
     """
+    if task.policy == "orca":
+        raise ValueError("policy 'orca' decides with companion.core.orca_task.decide_orca")
     vel_b = np.asarray(own_vel_body_mps, dtype=float)
     pos = np.asarray(own_pos_ne_m, dtype=float)
     yaw = np.asarray(yaw_rad, dtype=float)

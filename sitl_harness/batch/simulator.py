@@ -341,7 +341,9 @@ def simulate(
     so a caller can store results while the rest of the batch is still flying. With
     `with_series`, metrics also carry the trajectories (`t_s`, `pos_ne_m`, `yaw_rad`) and per-pair
     error series, for plots. `decider_factory(cell, n_runs)` replaces the Brain (for tools that
-    compare deciders); by default every drone runs `BrainDecider`. `on_tick(t_s)` is called
+    compare deciders); by default every drone runs `BrainDecider`; a decider with an
+    `observe_truth(pos_ne_m, vel_ne_mps)` method is given the true state before every step
+    (`sitl_harness.batch.oracle`). `on_tick(t_s)` is called
     every `PROGRESS_EVERY_TICKS` ticks, for progress displays.
     """
     r_total, n, sim = len(seeds), cell.team_size, cell.sim
@@ -352,6 +354,7 @@ def simulate(
     mc = dynamics.MulticopterParams(tau_s=sim.tau_s, max_accel_mps2=sim.max_accel_mps2)
     dyn = dynamics.Dynamics(sim.dynamics, paper=mc)  # type: ignore[arg-type]
     decider = (decider_factory or BrainDecider)(cell, r_total)
+    observe_truth = getattr(decider, "observe_truth", None)
 
     # state of the active runs; `active` maps batch rows to run indices
     active = np.arange(r_total)
@@ -455,7 +458,9 @@ def simulate(
             received = np.zeros((active.size, n, n), dtype=bool)
             rx = np.zeros((active.size, n, n, N_RX_FIELDS))
 
-        # 3. the Brain of every drone
+        # 3. the Brain of every drone (a decider that wants the truth, e.g. the oracle, gets it)
+        if observe_truth is not None:
+            observe_truth(pos, vel)
         out = decider.step(t, vb_x, vb_y, yaw_meas, h_meas, pos, received, rx)
         rec_est[tick, rows] = out.est_rel_body_m
         rec_valid[tick, rows] = out.est_valid

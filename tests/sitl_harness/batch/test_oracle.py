@@ -1,0 +1,38 @@
+"""The oracle decider: the Brain's decision rule with perfect relative positions and velocities."""
+
+import numpy as np
+import pytest
+
+from sitl_harness.batch.oracle import OracleDecider
+from sitl_harness.batch.simulator import Cell, SimParams, simulate
+
+# the paper's config 11 (4 m arena, 0.5 m MAVs), 3 MAVs, start yaws 0, 1, 2 rad
+CONFIG_11 = dict(arena_side_m=4.0, diameter_m=0.5, team_size=3)
+SIM = SimParams(duration_s=60.0, yaw_rad=(0.0, 1.0, 2.0))
+SEEDS = list(range(101, 107))
+
+
+@pytest.mark.parametrize("brain", [{}, {"task": {"policy": "orca"}}], ids=["cones", "orca"])
+def test_oracle_with_three_drones_never_collides(brain):
+    cell = Cell(**CONFIG_11, sim=SIM, brain=brain)
+    runs = simulate(cell, SEEDS, decider_factory=OracleDecider)
+    assert not any(m["collided"] for m in runs)
+    assert all(m["flight_time_s"] == 60.0 for m in runs)
+    # and the rule acts: drones do get in each other's way
+    assert sum(m["rule_counts"]["M2"] for m in runs) > 100
+
+
+def test_the_same_rule_on_estimates_collides_where_the_oracle_does_not():
+    # the paper's filter (RSSI, one hypothesis) in the same cell: collisions are the estimate's
+    cell = Cell(**CONFIG_11, sim=SIM)
+    assert sum(m["collided"] for m in simulate(cell, SEEDS)) >= 2
+
+
+def test_oracle_estimates_are_the_truth_in_the_measured_frame():
+    sim = SimParams(duration_s=3.0, yaw_rad=(0.0, 1.0, 2.0), sigma_psi_rad=0.0)
+    cell = Cell(**CONFIG_11, sim=sim)
+    (m,) = simulate(cell, [5], decider_factory=OracleDecider, with_series=True)
+    # with exact yaws the estimate is exact (recorded as float32): no range or bearing error
+    assert m["range_rmse_m"] == pytest.approx(0.0, abs=1e-6)
+    assert m["bearing_rmse_rad"] == pytest.approx(0.0, abs=1e-6)
+    assert np.isfinite(m["range_rmse_m"])
