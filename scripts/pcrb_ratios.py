@@ -1,0 +1,70 @@
+"""Localization RMSE over the posterior Cramer-Rao bound, per configuration and radio; JSON.
+
+Batch runs with series (`simulate(..., with_series=True)`); for every ordered pair the bound of
+`sitl_harness.batch.pcrb.run_bounds` along the true trajectory; after `--after` seconds
+(converged), the ratio sqrt(mean err^2) / sqrt(mean bound^2) over all pairs and runs.
+
+Usage: `.venv/bin/python scripts/pcrb_ratios.py [--seeds 1-20] [--duration 60] [--after 20]`
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from sitl_harness.batch.pcrb import run_bounds
+from sitl_harness.batch.simulator import Cell, SimParams, simulate
+from sitl_harness.channel import ChannelParams
+
+CASES = [  # (label, arena side, diameter, team size)
+    ("config 4, 2 MAVs", 4.0, 0.1, 2),
+    ("config 4, 3 MAVs", 4.0, 0.1, 3),
+    ("config 11, 3 MAVs", 4.0, 0.5, 3),
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="1-20")
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--after", type=float, default=20.0)
+    ap.add_argument("--hypotheses", type=int, default=1)
+    args = ap.parse_args(argv)
+    first, last = (int(x) for x in args.seeds.split("-"))
+    seeds = list(range(first, last + 1))
+    rows = []
+    for label, side, diameter, n in CASES:
+        for radio in ("rssi", "uwb"):
+            sim = SimParams(duration_s=args.duration, yaw_rad=(0.0, 1.0, 2.0))
+            cell = Cell(
+                side, diameter, n, sim=sim, channel=ChannelParams(measure=radio, uwb_noise_m=0.1),
+                brain={"hypotheses": args.hypotheses},
+            )  # fmt: skip
+            err2, bound2 = [], []
+            for run in simulate(cell, seeds, with_series=True):
+                t = np.asarray(run["t_s"])
+                bounds = run_bounds(
+                    run, sim.height_m, sim.control_dt_s, sim.ticks_per_message, radio
+                )
+                for err, bound in bounds.values():
+                    late = (t > args.after) & np.isfinite(err)
+                    err2.append(err[late] ** 2)
+                    bound2.append(bound[late] ** 2)
+            e, b = np.concatenate(err2), np.concatenate(bound2)
+            rmse, pcrb = float(np.sqrt(e.mean())), float(np.sqrt(b.mean()))
+            rows.append(
+                {"case": label, "radio": radio, "samples": int(e.size), "rmse_m": rmse,
+                 "pcrb_m": pcrb, "ratio": rmse / pcrb}
+            )  # fmt: skip
+            print(json.dumps(rows[-1]), flush=True)
+    print("| case | radio | RMSE m | PCRB m | RMSE / PCRB |\n| --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['case']} | {r['radio']} | {r['rmse_m']:.2f} | {r['pcrb_m']:.2f} | "
+              f"{r['ratio']:.1f} |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
