@@ -149,6 +149,72 @@ class ProcessModel:
 
 
 @dataclass(frozen=True, slots=True)
+class TurningProcessModel:
+    """Eq. 4 for turning drones: the receiver's yaw rate turns its body frame, so p_ji, v_i and
+    v_jRi (all in that frame) rotate by -omega_i dt; the yaws advance by their rates.
+
+    Over one step both drones' velocities are taken constant over ground (as eq. 4 does) and the
+    yaw rates constant: x' = R(-omega_i dt) applied to [p + (v_jRi - v_i) dt, v_i, v_jRi], psi_j
+    += omega_j dt, psi_i += omega_i dt. With both rates 0 it is exactly `ProcessModel`. The own
+    rate comes from the own autopilot, the neighbour's from its messages (a field, or successive
+    yaws). Linear in x for given rates, so F is the transition matrix itself. Same Q as eq. 7.
+    """
+
+    sigma_qp: float = 0.1
+    sigma_qv: float = 0.5
+    sigma_qpsi: float = 0.5
+    sigma_qz: float = 0.5
+
+    def __post_init__(self) -> None:
+        if min(self.sigma_qp, self.sigma_qv, self.sigma_qpsi, self.sigma_qz) < 0:
+            raise ValueError(f"process noise SDs must be >= 0: {self}")
+
+    @property
+    def noise_var(self) -> NDArray[np.float64]:
+        """Diagonal of Q, shape (10,)."""
+        sd = [self.sigma_qp] * 2 + [self.sigma_qv] * 4 + [self.sigma_qpsi] * 2 + [self.sigma_qz] * 2
+        return np.square(np.asarray(sd, dtype=float))
+
+    def jacobian(
+        self,
+        x: ArrayLike,
+        dt_s: ArrayLike,
+        yaw_rate_i_radps: ArrayLike,
+        yaw_rate_j_radps: ArrayLike,
+    ) -> NDArray[np.float64]:
+        """F = df/dx `(..., 10, 10)` for per-filter dt and yaw rates (scalars broadcast)."""
+        del yaw_rate_j_radps  # it only shifts psi_j: no x dependence
+        x = np.asarray(x, dtype=float)
+        shape = x.shape[:-1]
+        dt = np.broadcast_to(np.asarray(dt_s, dtype=float), shape)
+        theta = np.broadcast_to(np.asarray(yaw_rate_i_radps, dtype=float), shape) * dt
+        c, s = np.cos(theta), np.sin(theta)
+        jac = np.broadcast_to(np.eye(N_STATE), shape + (N_STATE, N_STATE)).copy()
+        # R(-theta) = [[c, s], [-s, c]] on (x, y), (vx_i, vy_i) and (vx_jRi, vy_jRi)
+        for a, b in ((X, Y), (VX_I, VY_I), (VX_JRI, VY_JRI)):
+            jac[..., a, a], jac[..., a, b], jac[..., b, a], jac[..., b, b] = c, s, -s, c
+        for col, sign in ((VX_I, -1.0), (VX_JRI, 1.0)):
+            jac[..., X, col], jac[..., X, col + 1] = sign * dt * c, sign * dt * s
+            jac[..., Y, col], jac[..., Y, col + 1] = -sign * dt * s, sign * dt * c
+        return jac
+
+    def function(
+        self,
+        x: ArrayLike,
+        dt_s: ArrayLike,
+        yaw_rate_i_radps: ArrayLike,
+        yaw_rate_j_radps: ArrayLike,
+    ) -> NDArray[np.float64]:
+        """x_{k+1} = f(x_k, dt, omega_i, omega_j)."""
+        x = np.asarray(x, dtype=float)
+        out = (self.jacobian(x, dt_s, yaw_rate_i_radps, 0.0) @ x[..., None])[..., 0]
+        dt = np.asarray(dt_s, dtype=float)
+        out[..., PSI_J] += np.asarray(yaw_rate_j_radps, dtype=float) * dt
+        out[..., PSI_I] += np.asarray(yaw_rate_i_radps, dtype=float) * dt
+        return out
+
+
+@dataclass(frozen=True, slots=True)
 class OwnStateModel(_Linearised):
     """The 8 non-range rows of eq. 5: [vx_i, vy_i, vx_j, vy_j, psi_j, psi_i, z_j, z_i].
 

@@ -96,3 +96,60 @@ def test_noise_defaults_are_the_papers():
 def test_bad_parameters_raise(build):
     with pytest.raises(ValueError):
         build()
+
+
+# -- the yaw-rate-aware process model --------------------------------------------------------
+
+
+def test_turning_process_jacobian_matches_finite_differences():
+    from companion.core.models import TurningProcessModel
+
+    rng = np.random.default_rng(3)
+    x = _random_states(rng, 60)
+    dt = rng.uniform(0.05, 0.5, size=60)
+    w_i, w_j = rng.uniform(-0.5, 0.5, size=(2, 60))
+    proc = TurningProcessModel()
+    analytic = proc.jacobian(x, dt, w_i, w_j)
+    numeric = _numerical_jacobian(lambda s: proc.function(s, dt, w_i, w_j), x)
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(proc.noise_var, ProcessModel().noise_var)
+
+
+def test_turning_process_without_rates_is_the_papers_bit_for_bit():
+    from companion.core.models import TurningProcessModel
+
+    rng = np.random.default_rng(4)
+    x = _random_states(rng, 40)
+    dt = rng.uniform(0.05, 0.5, size=40)
+    turning = TurningProcessModel().function(x, dt, 0.0, 0.0)
+    np.testing.assert_allclose(turning, ProcessModel().function(x, dt), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(
+        TurningProcessModel().jacobian(x, dt, 0.0, 0.0), ProcessModel().jacobian(x, dt)
+    )
+
+
+def test_turning_process_is_exact_for_constant_velocities_and_yaw_rates():
+    # two drones flying straight over ground while yawing at constant rates: the model maps the
+    # true state at t to the true state at t + dt (the paper's model misses by the rotation)
+    from companion.core.frames import ne_to_body
+    from companion.core.models import TurningProcessModel
+    from companion.core.state import PSI_I, PSI_J, VX_I, VX_JRI, Z_I, Z_J, X
+
+    p_i, p_j = np.array([0.0, 0.0]), np.array([2.0, 1.0])
+    v_i, v_j = np.array([0.5, 0.1]), np.array([-0.3, 0.4])
+    psi_i, psi_j, w_i, w_j = 0.3, -1.0, 0.3, -0.2
+
+    def state(t):
+        yi, yj = psi_i + w_i * t, psi_j + w_j * t
+        x = np.zeros(N_STATE)
+        x[X : X + 2] = ne_to_body((p_j + v_j * t) - (p_i + v_i * t), yi)
+        x[VX_I : VX_I + 2] = ne_to_body(v_i, yi)
+        x[VX_JRI : VX_JRI + 2] = ne_to_body(v_j, yi)
+        x[PSI_J], x[PSI_I], x[Z_J], x[Z_I] = yj, yi, 1.0, 1.2
+        return x
+
+    dt = 0.2
+    moved = TurningProcessModel().function(state(1.0), dt, w_i, w_j)
+    np.testing.assert_allclose(moved, state(1.0 + dt), atol=1e-12)
+    paper = ProcessModel().function(state(1.0), dt)
+    assert np.abs(paper[X : X + 2] - state(1.0 + dt)[X : X + 2]).max() > 0.05
