@@ -47,7 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 from companion.core import ekf
 from companion.core.cones import ConeParams, Cones, expansion_angle_rad
 from companion.core.frames import ne_to_body
-from companion.core.models import Models
+from companion.core.models import Models, TurningProcessModel
 from companion.core.orca import OrcaParams
 from companion.core.orca_task import decide_orca
 from companion.core.state import N_STATE, VX_I, VX_JRI, Z_I, Z_J, X, Y
@@ -86,6 +86,9 @@ class BrainParams:
     max_command_speed_mps: float = 2.0
     hypotheses: int = 1
     hypothesis_memory_s: float = 5.0
+    #: predict with the own yaw rate (`models.TurningProcessModel`: the own body frame turns)
+    #: instead of eq. 4's constant headings; needs `OwnArrays.yaw_rate_radps`
+    yaw_rate_model: bool = False
 
     def __post_init__(self) -> None:
         problems = []
@@ -123,6 +126,8 @@ class OwnArrays(NamedTuple):
     height_m: ArrayLike
     north_m: ArrayLike
     east_m: ArrayLike
+    #: the autopilot's yaw rate (rad/s); used by the filter only with `yaw_rate_model`
+    yaw_rate_radps: ArrayLike | None = None
 
 
 class ReceptionArrays(NamedTuple):
@@ -220,7 +225,25 @@ def seq_newer(a: ArrayLike, b: ArrayLike) -> NDArray[np.bool_]:
 
 
 def _own_arrays(own: OwnArrays) -> tuple[NDArray[np.float64], ...]:
-    return tuple(np.asarray(a, dtype=float) for a in own)
+    return tuple(np.asarray(a, dtype=float) for a in own[:6])
+
+
+def _turning_predict(
+    x: NDArray[np.float64],
+    P: NDArray[np.float64],
+    dt: NDArray[np.float64],
+    yaw_rate: NDArray[np.float64],
+    models: Models,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`ekf.predict` with `TurningProcessModel` (the neighbour's rate taken as 0: its yaw is
+    measured in every message); same Q."""
+    q = models.process
+    turning = TurningProcessModel(q.sigma_qp, q.sigma_qv, q.sigma_qpsi, q.sigma_qz)
+    F = turning.jacobian(x, dt, yaw_rate, 0.0)
+    x_new = turning.function(x, dt, yaw_rate, 0.0)
+    P_new = F @ P @ np.swapaxes(F, -1, -2)
+    P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2)) + np.diag(turning.noise_var)
+    return x_new, P_new
 
 
 def _command_direction_ne(
@@ -336,7 +359,10 @@ def ingest(
     # the accepted rows, flat: own state per drone, reception per slot
     batch_shape, n_slots = shape[:-1], shape[-1]
     drone = rows // n_slots
-    vx, vy, yaw, height, north, east = (_flat(a, batch_shape) for a in own)
+    vx, vy, yaw, height, north, east = (_flat(a, batch_shape) for a in own[:6])
+    rate = None
+    if params.yaw_rate_model and own.yaw_rate_radps is not None:
+        rate = _flat(own.yaw_rate_radps, batch_shape)[drone]
     seq_k = _flat(seq, shape, np.int64)[rows]
     rx_t_k = _flat(rx_t, shape)[rows]
     rssi = _flat(rx.rssi_dbm, shape)[rows]
@@ -356,7 +382,7 @@ def ingest(
     last_rx = state.last_rx_s.reshape(-1)[rows]
     was_active = state.active.reshape(-1)[rows]
     dt = np.clip(np.where(was_active, rx_t_k - last_rx, 0.0), 0.0, params.silence_timeout_s)
-    rows_in = _RowsIn(z_own, rssi, rng, drone, yaw, pos_ne, ~was_active, dt)
+    rows_in = _RowsIn(z_own, rssi, rng, drone, yaw, pos_ne, ~was_active, dt, rate)
     x = state.x.copy()
     P = state.P.copy()
     K = params.hypotheses
@@ -391,6 +417,7 @@ class _RowsIn(NamedTuple):
     pos_ne: NDArray[np.float64] | None
     new: NDArray[np.bool_]  #: the slot is new: start its filter before the update
     dt: NDArray[np.float64]
+    yaw_rate: NDArray[np.float64] | None = None  #: own yaw rate per row (yaw_rate_model)
 
 
 def _filter_rows(
@@ -407,7 +434,10 @@ def _filter_rows(
     log-likelihood of each row's range measurement at its prediction (0 without one).
     """
     models = params.models
-    x_prior, P_prior = ekf.predict(x_rows, P_rows, r.dt, models.process)
+    if r.yaw_rate is None:
+        x_prior, P_prior = ekf.predict(x_rows, P_rows, r.dt, models.process)
+    else:
+        x_prior, P_prior = _turning_predict(x_rows, P_rows, r.dt, r.yaw_rate, models)
 
     def start(idx: NDArray[np.intp]) -> tuple[NDArray, NDArray]:
         turn = None if turn_rad is None else turn_rad[idx]
@@ -456,6 +486,7 @@ def _filter_hypotheses(
     tiled = _RowsIn(
         *(np.repeat(a, K, axis=0) for a in (r.z_own, r.rssi, r.rng, r.drone)),
         r.yaw, r.pos_ne, np.repeat(r.new, K), np.repeat(r.dt, K),
+        None if r.yaw_rate is None else np.repeat(r.yaw_rate, K),
     )  # fmt: skip
     turn = np.tile(2.0 * np.pi * np.arange(K) / K, k)
     x_h, P_h, gated_h, reset_h, ll = _filter_rows(
@@ -488,7 +519,7 @@ def decide_step(
     params: BrainParams, state: BrainState, t_s: float, own: OwnArrays
 ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
     """Cones from the (extrapolated) estimates, the room task, the speed clamp."""
-    vx, vy, yaw, height, north, east = _own_arrays(own)
+    vx, vy, yaw, height, north, east = _own_arrays(own)[:6]
     x = state.x
     age = np.clip(t_s - state.last_rx_s, 0.0, params.silence_timeout_s)
     age = np.where(state.active, age, 0.0)

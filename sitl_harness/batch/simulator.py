@@ -279,6 +279,8 @@ class BrainDecider:
         if n == 1:
             self._others = np.zeros((1, 1), dtype=np.intp)
         self._rows = np.arange(n)[:, None]
+        #: the autopilots' yaw rates (exact, as a gyro's to ~0.01 rad/s), for `yaw_rate_model`
+        self._yaw_rate = np.resize(np.asarray(cell.sim.yaw_rate_radps), n)
 
     def drop(self, keep: NDArray[np.intp]) -> None:
         self.brain.select(keep)
@@ -295,8 +297,9 @@ class BrainDecider:
         rx: NDArray[np.float64],
     ) -> Decision:
         own = OwnArrays(
-            vx_body_mps, vy_body_mps, yaw_rad, height_m, pos_ne_m[..., 0], pos_ne_m[..., 1]
-        )
+            vx_body_mps, vy_body_mps, yaw_rad, height_m, pos_ne_m[..., 0], pos_ne_m[..., 1],
+            self._yaw_rate if self.params.yaw_rate_model else None,
+        )  # fmt: skip
         rows, others = self._rows, self._others
         got = received[:, rows, others]  # (R, N, S)
         if received.shape[-1] == 1:
