@@ -13,7 +13,7 @@ Every control tick (`control_dt_s`, 0.1 s = 10 Hz by default, the daemon's rate)
      what arrived;
   4. the command (body frame) is turned into north-east with the same measured yaw, as the daemon
      does before sending LOCAL_NED setpoints, and the multicopter dynamics
-     (`sitl_harness.dynamics`) fly it for one tick;
+     (`sitl_harness.dynamics`, "ardupilot" or "paper") fly it for one tick;
   5. contact (centres closer than one diameter, checked along the whole step) ends a run; so does
      its time limit. Finished runs are dropped from the batch and cost nothing afterwards.
 
@@ -37,10 +37,11 @@ from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionAr
 from companion.core.cones import ConeParams
 from companion.core.task import Arena, TaskParams
 from ground.metrics import SquareArena, run_metrics, segment_min_distance_m
-from sitl_harness import dynamics
+from sitl_harness import dynamics, layouts
 from sitl_harness.channel import ChannelParams, LinkNoise, draw_link_noise, sample_links
 from sitl_harness.errors import ParameterError
 
+MAX_TEAM_SIZE = 32  #: largest team a cell may hold
 NOISE_BLOCK_TICKS = 64  #: ticks of noise drawn per run at a time
 PROGRESS_EVERY_TICKS = 100  #: how often `simulate` reports its simulated time
 
@@ -59,8 +60,11 @@ class SimParams:
     yaw_rad: tuple[float, ...] = (0.0,)  #: heading per drone (cycled); paper: 0 for all
     yaw_rate_radps: tuple[float, ...] = (0.0,)  #: heading rate per drone (cycled)
     start_inset_m: float = 0.25  #: start this far inside the arena corners
-    tau_s: float = dynamics.MulticopterParams().tau_s  #: velocity time constant of the vehicle
-    max_accel_mps2: float = dynamics.MulticopterParams().max_accel_mps2
+    tau_s: float = dynamics.MulticopterParams().tau_s  #: "paper": velocity time constant
+    max_accel_mps2: float = dynamics.MulticopterParams().max_accel_mps2  #: "paper": accel limit
+    #: vehicle model (`sitl_harness.dynamics`): "ardupilot" = fitted to ArduPilot SITL's GUIDED
+    #: velocity steps; "paper" = the first-order lag above (the paper campaign's, bit for bit)
+    dynamics: str = "ardupilot"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "yaw_rad", tuple(float(v) for v in _as_tuple(self.yaw_rad)))
@@ -76,6 +80,10 @@ class SimParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ParameterError(f"sim parameter {name}={v!r} must be >= 0")
+        if self.dynamics not in dynamics.DYNAMICS_NAMES:
+            raise ParameterError(
+                f"sim parameter dynamics={self.dynamics!r} must be one of {dynamics.DYNAMICS_NAMES}"
+            )
         if not self.yaw_rad or not self.yaw_rate_radps:
             raise ParameterError("sim parameters yaw_rad and yaw_rate_radps need >= 1 value")
         ratio = self.message_period_s / self.control_dt_s
@@ -111,12 +119,20 @@ class Cell:
     brain: dict[str, Any] = field(default_factory=dict)  #: BrainParams overrides
 
     def __post_init__(self) -> None:
-        if not 1 <= self.team_size <= 4:
-            raise ParameterError(f"team_size={self.team_size} must be 1..4 (one per corner)")
+        if not 1 <= self.team_size <= MAX_TEAM_SIZE:
+            raise ParameterError(f"team_size={self.team_size} must be 1..{MAX_TEAM_SIZE}")
         if not (self.diameter_m > 0 and self.arena_side_m > 2 * self.sim.start_inset_m):
             raise ParameterError(
                 f"need diameter_m > 0 and arena_side_m > 2 start_inset_m, got "
                 f"{self.diameter_m}, {self.arena_side_m}"
+            )
+        spacing = layouts.min_start_spacing_m(
+            self.team_size, self.arena_side_m, self.sim.start_inset_m
+        )
+        if spacing <= self.diameter_m:
+            raise ParameterError(
+                f"{self.team_size} MAVs of {self.diameter_m} m do not fit on the border of a "
+                f"{self.arena_side_m} m arena (starts {spacing:.2f} m apart): use a larger arena"
             )
 
     @property
@@ -124,11 +140,11 @@ class Cell:
         return SquareArena(self.arena_side_m)
 
     def start_positions_ne_m(self) -> NDArray[np.float64]:
-        """Drone k starts at corner k of (south-west, north-east, south-east, north-west), inset:
-        two drones face each other across the diagonal, three converge from three corners."""
-        s, d = self.arena_side_m, self.sim.start_inset_m
-        corners = np.array([[d, d], [s - d, s - d], [d, s - d], [s - d, d]])
-        return corners[: self.team_size]
+        """`sitl_harness.layouts`: up to 4 drones at the paper's corners (drone k at corner k of
+        SW, NE, SE, NW, inset), larger teams evenly along the inset border."""
+        return layouts.start_positions_ne_m(
+            self.team_size, self.arena_side_m, self.sim.start_inset_m
+        )
 
 
 def resolved(cell: Cell) -> dict[str, Any]:
@@ -263,6 +279,8 @@ class BrainDecider:
         if n == 1:
             self._others = np.zeros((1, 1), dtype=np.intp)
         self._rows = np.arange(n)[:, None]
+        #: the autopilots' yaw rates (exact, as a gyro's to ~0.01 rad/s), for `yaw_rate_model`
+        self._yaw_rate = np.resize(np.asarray(cell.sim.yaw_rate_radps), n)
 
     def drop(self, keep: NDArray[np.intp]) -> None:
         self.brain.select(keep)
@@ -279,8 +297,9 @@ class BrainDecider:
         rx: NDArray[np.float64],
     ) -> Decision:
         own = OwnArrays(
-            vx_body_mps, vy_body_mps, yaw_rad, height_m, pos_ne_m[..., 0], pos_ne_m[..., 1]
-        )
+            vx_body_mps, vy_body_mps, yaw_rad, height_m, pos_ne_m[..., 0], pos_ne_m[..., 1],
+            self._yaw_rate if self.params.yaw_rate_model else None,
+        )  # fmt: skip
         rows, others = self._rows, self._others
         got = received[:, rows, others]  # (R, N, S)
         if received.shape[-1] == 1:
@@ -325,7 +344,9 @@ def simulate(
     so a caller can store results while the rest of the batch is still flying. With
     `with_series`, metrics also carry the trajectories (`t_s`, `pos_ne_m`, `yaw_rad`) and per-pair
     error series, for plots. `decider_factory(cell, n_runs)` replaces the Brain (for tools that
-    compare deciders); by default every drone runs `BrainDecider`. `on_tick(t_s)` is called
+    compare deciders); by default every drone runs `BrainDecider`; a decider with an
+    `observe_truth(pos_ne_m, vel_ne_mps)` method is given the true state before every step
+    (`sitl_harness.batch.oracle`). `on_tick(t_s)` is called
     every `PROGRESS_EVERY_TICKS` ticks, for progress displays.
     """
     r_total, n, sim = len(seeds), cell.team_size, cell.sim
@@ -334,7 +355,9 @@ def simulate(
     dt, p_msg, n_ticks = sim.control_dt_s, sim.ticks_per_message, sim.n_ticks
     arena = cell.arena
     mc = dynamics.MulticopterParams(tau_s=sim.tau_s, max_accel_mps2=sim.max_accel_mps2)
+    dyn = dynamics.Dynamics(sim.dynamics, paper=mc)  # type: ignore[arg-type]
     decider = (decider_factory or BrainDecider)(cell, r_total)
+    observe_truth = getattr(decider, "observe_truth", None)
 
     # state of the active runs; `active` maps batch rows to run indices
     active = np.arange(r_total)
@@ -343,6 +366,7 @@ def simulate(
     centre_dir = arena.centre_ne_m - pos
     centre_dir /= np.linalg.norm(centre_dir, axis=-1, keepdims=True)
     vel = float(decider.v_nominal_mps) * centre_dir  # already flying towards the centre
+    dyn.start(pos, vel)
     yaw0 = np.resize(np.asarray(sim.yaw_rad), n)
     yaw_rate = np.resize(np.asarray(sim.yaw_rate_radps), n)
     height = np.full(n, sim.height_m)
@@ -437,7 +461,9 @@ def simulate(
             received = np.zeros((active.size, n, n), dtype=bool)
             rx = np.zeros((active.size, n, n, N_RX_FIELDS))
 
-        # 3. the Brain of every drone
+        # 3. the Brain of every drone (a decider that wants the truth, e.g. the oracle, gets it)
+        if observe_truth is not None:
+            observe_truth(pos, vel)
         out = decider.step(t, vb_x, vb_y, yaw_meas, h_meas, pos, received, rx)
         rec_est[tick, rows] = out.est_rel_body_m
         rec_valid[tick, rows] = out.est_valid
@@ -452,7 +478,8 @@ def simulate(
         cmd_ne = np.stack(
             [c_m * cmd[..., 0] - s_m * cmd[..., 1], s_m * cmd[..., 0] + c_m * cmd[..., 1]], axis=-1
         )
-        new_pos, vel = dynamics.step(pos, vel, cmd_ne, dt, mc)
+        dyn.advance(cmd_ne, dt)
+        new_pos, vel = dyn.pos_ne_m, dyn.vel_ne_mps
 
         # 5. contact anywhere along the step ends a run
         rel0, rel1 = pos[:, ju] - pos[:, iu], new_pos[:, ju] - new_pos[:, iu]
@@ -470,4 +497,5 @@ def simulate(
             rows = active
             noise.drop(keep)
             decider.drop(keep)
+            dyn.select(keep)
     return [r for r in results if r is not None]
