@@ -39,6 +39,7 @@ def supported(params) -> bool:
         and type(m.rssi) is RssiModel
         and type(m.uwb) is UwbRangeModel
         and type(m.process) is ProcessModel
+        and not params.yaw_rate_model  # the turning prediction runs on numpy only
     )
 
 
@@ -108,7 +109,9 @@ def _flat(a, shape: tuple[int, ...], dtype=np.float64) -> NDArray:
 
 
 def _own(own, batch: tuple[int, ...]) -> list[NDArray]:
-    """The own-state fields as flat float arrays (one conversion for a single drone's floats)."""
+    """The six own-state fields the kernels use as flat float arrays (one conversion for a single
+    drone's floats); the yaw rate serves only the numpy turning model."""
+    own = tuple(own)[:6]
     if not batch and all(isinstance(v, float) for v in own):
         flat = np.array(own, dtype=float)
         return [flat[i : i + 1] for i in range(len(own))]
