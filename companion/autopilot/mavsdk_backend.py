@@ -47,6 +47,15 @@ _MODES = {
 }
 
 
+#: MAVSDK LandedState names -> AutopilotState.landed
+_LANDED = {
+    "ON_GROUND": "on_ground",
+    "IN_AIR": "in_air",
+    "TAKING_OFF": "takeoff",
+    "LANDING": "landing",
+}
+
+
 class MavsdkAutopilot(Autopilot):
     """Autopilot over MAVSDK 4 (PX4 OFFBOARD); same behaviour as MavlinkAutopilot."""
 
@@ -84,6 +93,7 @@ class MavsdkAutopilot(Autopilot):
         self._range_t = -math.inf
         self._setpoint_t = -math.inf
         self._commanding = False  # True while a caller's (not our hold) setpoint is streaming
+        self._landed = "unknown"
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -210,6 +220,7 @@ class MavsdkAutopilot(Autopilot):
             (tel.subscribe_armed(), self._on_armed),
             (tel.subscribe_flight_mode(), self._on_mode),
             (tel.subscribe_distance_sensor(), self._on_range),
+            (tel.subscribe_landed_state(), self._on_landed),
         ):
             self._tasks.append(asyncio.create_task(self._consume(stream, handler)))
 
@@ -228,9 +239,13 @@ class MavsdkAutopilot(Autopilot):
             if await system.is_connected():
                 break
             await asyncio.sleep(0.05)
-        for setter in (tel.set_rate_position_velocity_ned, tel.set_rate_attitude_euler):
+        for setter, factor in (
+            (tel.set_rate_position_velocity_ned, 1.0),
+            (tel.set_rate_attitude_euler, 1.0),
+            (tel.set_rate_landed_state, 0.25),  # take-off finished? (EXTENDED_SYS_STATE)
+        ):
             try:
-                await setter(self.state_rate_hz)
+                await setter(self.state_rate_hz * factor)
             except MavsdkError as exc:
                 log.warning("MAVSDK could not set a telemetry rate: %s", exc)
 
@@ -252,6 +267,10 @@ class MavsdkAutopilot(Autopilot):
         self._mode = _MODES.get(name, name)
         self._refresh_status()
 
+    def _on_landed(self, state: Any) -> None:
+        name = getattr(state, "name", str(state))
+        self._landed = _LANDED.get(name, "unknown")
+
     def _on_range(self, ds: Any) -> None:
         if math.isfinite(ds.current_distance_m):
             self._range_m, self._range_t = float(ds.current_distance_m), self._clock()
@@ -268,6 +287,7 @@ class MavsdkAutopilot(Autopilot):
             range_m=self._range_m,
             range_t_s=self._range_t,
             flavour="px4",
+            landed=self._landed,
         )
 
     def _on_link_up(self) -> None:
@@ -277,6 +297,7 @@ class MavsdkAutopilot(Autopilot):
     def _on_link_down(self) -> None:
         self._pv = None
         self._yaw_rad = None
+        self._landed = "unknown"
 
     async def _setpoint_hold_loop(self) -> None:
         """A setpoint the caller stopped refreshing for setpoint_hold_s: brake, offboard off."""
