@@ -13,8 +13,13 @@ everything that can fail at start checked, the optional take-off; then the loops
   last, never reaches the Brain (`companion.core.sanity`; counted in `own_state_rejected`);
 - control: step the Brain at `rates.control_hz` and stream the setpoint (the task rule runs on
   even without receptions); the watchdog lives here: no setpoint goes out unless the link is up,
-  the vehicle is in its guided mode and the state it was computed from is fresh;
-- flush: the flight log reaches the disk at least every `log.flush_interval_s`.
+  the vehicle is armed in its guided mode (the pilot's mode change wins at once) and airborne
+  with its take-off finished, the ground station has not paused it, and the state it was
+  computed from is fresh;
+- flush: the flight log reaches the disk at least every `log.flush_interval_s`;
+- operator (pymavlink backend): the GCS side of component 191 (`companion.operator`): heartbeat
+  status, status texts from events, estimates, SWL_* parameters applied live, pause / resume /
+  hand back / land commands (handled at the end of this class).
 
 SIGINT/SIGTERM stop the loops, then the configured shutdown action (land / hold / handback)
 runs while the autopilot link is still open. A radio failure restarts the driver with back-off;
