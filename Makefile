@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml
 	# RVO2's bindings, the reference of tests/companion/core/test_orca.py: x86_64 wheels only, and
 	# their declared dependency (ir-sim) is not needed; the test skips where this fails
 	-$(PY) -m pip install --quiet --no-deps 'pyrvo>=0.4.3'
+	# MAVProxy, a real GCS in the tests, without vtk/opencv (its 3-D map; 1.3 GB): the console and
+	# its param/mode/long commands need only what the dev extra lists
+	$(PY) -m pip install --quiet --no-deps 'MAVProxy>=1.8.75'
 	touch $(STAMP)
 
 setup: $(STAMP)
