@@ -8,10 +8,13 @@
   `cpu_percent_baseline` the same tool over the same span with 1 drone, and their ratio;
 - `estimate_age_ms_p50/p99/max`: at each table redraw, the age of every estimate on screen
   (now minus the moment its companion sent it; both processes read CLOCK_MONOTONIC);
-  `newest_estimate_age_ms_p50` the newest one per redraw;
-- `param_set_rtt_ms_p50/p99`: PARAM_SET -> PARAM_VALUE round trip to one companion. The fake
-  companion answers at once, so this is the ground's and the link's share; H1's daemon answers
-  from its own loop (add its step time).
+  `newest_estimate_age_ms_p50` the newest one per redraw; `estimate_delivery_ms_p50/p99` the
+  part of it spent between sending and the ground taking it in (the rest is the wait for the
+  next estimate, 1 s apart per neighbour); `messages_per_s` against `messages_per_s_nominal`
+  says how far the fake swarm (one Python process) kept its schedule;
+- `param_set_rtt_ms_p50/p99`: PARAM_SET -> PARAM_VALUE round trip to one companion, with the
+  20 drones talking (`..._baseline`: with one). The fake companion answers at once, so this is
+  the ground's and the link's share; H1's daemon answers from its own loop (add its step time).
 - `messages_per_s`, `record_messages`, `load_average`.
 
 Usage: `.venv/bin/python benchmarks/ground.py [--drones 20] [--seconds 15]`. The fake swarm is
@@ -79,7 +82,7 @@ def watch(drones: int, seconds: float, measure_params: bool) -> dict:
                 if len(found) < drones:
                     raise SystemExit(f"only {len(found)} of {drones} companions heard")
                 g.step(1.0)
-                ages, newest = [], []
+                ages, newest, delivery = [], [], []
                 c0, t0, m0 = cpu_s(), time.monotonic(), g.view.messages
                 next_draw = t0
                 while time.monotonic() - t0 < seconds:
@@ -97,13 +100,20 @@ def watch(drones: int, seconds: float, measure_params: bool) -> dict:
                         if per_draw:
                             ages += per_draw
                             newest.append(min(per_draw))
+                        delivery += [
+                            e.t_s - e.time_boot_ms / 1000.0
+                            for v in g.view.vehicles.values()
+                            if v.companion is not None
+                            for e in v.companion.estimates.values()
+                            if e.complete
+                        ]
                         next_draw = now + 1.0
                 wall = time.monotonic() - t0
                 cpu = 100.0 * (cpu_s() - c0) / wall
                 rate = (g.view.messages - m0) / wall
                 rtts = []
                 if measure_params:
-                    for k in range(20):
+                    for k in range(10):
                         t_send = time.monotonic()
                         answer = g.set_param("SWL_SPEED", 0.5 + 0.01 * (k % 5), [1])[1]
                         if answer.ok:
@@ -114,14 +124,18 @@ def watch(drones: int, seconds: float, measure_params: bool) -> dict:
         fake.kill()
         fake.wait(timeout=10)
     ages_ms = 1000.0 * np.asarray(ages)
+    newest_ms = 1000.0 * np.asarray(newest)
     res = {
         "cpu_percent_one_core": round(cpu, 1),
         "messages_per_s": round(rate, 0),
         "record_messages": recorded,
-        "estimate_age_ms_p50": round(float(np.percentile(ages_ms, 50)), 1),
-        "estimate_age_ms_p99": round(float(np.percentile(ages_ms, 99)), 1),
-        "estimate_age_ms_max": round(float(ages_ms.max()), 1),
-        "newest_estimate_age_ms_p50": round(float(np.percentile(1000 * np.asarray(newest), 50)), 1),
+        "estimate_age_ms_p50": _pct(ages_ms, 50),
+        "estimate_age_ms_p99": _pct(ages_ms, 99),
+        "estimate_age_ms_max": _pct(ages_ms, 100),
+        "newest_estimate_age_ms_p50": _pct(newest_ms, 50),
+        "estimate_delivery_ms_p50": _pct(1000.0 * np.asarray(delivery), 50),
+        "estimate_delivery_ms_p99": _pct(1000.0 * np.asarray(delivery), 99),
+        "messages_per_s_nominal": drones * 5 * 10 + drones * (drones - 1) * 4,
     }
     if rtts:
         rtt_ms = 1000.0 * np.asarray(rtts)
@@ -131,6 +145,11 @@ def watch(drones: int, seconds: float, measure_params: bool) -> dict:
     return res
 
 
+def _pct(values: np.ndarray, q: float) -> float | None:
+    """A percentile, rounded; None when there is nothing (one drone has no neighbour)."""
+    return round(float(np.percentile(values, q)), 1) if values.size else None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--drones", type=int, default=20)
@@ -138,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     load0 = round(os.getloadavg()[0], 2)
     progress(f"baseline: 1 drone, {args.seconds:g} s")
-    base = watch(1, args.seconds, measure_params=False)
+    base = watch(1, args.seconds, measure_params=True)
     progress(f"{args.drones} drones, {args.seconds:g} s")
     full = watch(args.drones, args.seconds, measure_params=True)
     base_cpu = base["cpu_percent_one_core"]
@@ -150,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_ratio_vs_baseline": round(full["cpu_percent_one_core"] / base_cpu, 2)
         if base_cpu > 0 else None,
         "messages_per_s_baseline": base["messages_per_s"],
+        "param_set_rtt_ms_p50_baseline": base.get("param_set_rtt_ms_p50"),
+        "param_set_rtt_ms_p99_baseline": base.get("param_set_rtt_ms_p99"),
         "load_average": [load0, round(os.getloadavg()[0], 2)],
         "cpus": os.cpu_count(),
     }))  # fmt: skip

@@ -36,6 +36,7 @@ GCS_SYSTEM_ID = 255  #: the ground tool's MAVLink identity (a GCS)
 GCS_COMPONENT_ID = 190  #: MAV_COMP_ID_MISSIONPLANNER
 BACKOFF_S = (0.5, 1.0, 2.0, 5.0)  #: waits between attempts to (re)open an endpoint
 DEFAULT_BAUD = 57_600
+UDP_RCVBUF_BYTES = 4 << 20  #: asked of the kernel (it may cap it at net.core.rmem_max)
 
 _HOST_PORT = re.compile(r"^(?P<host>[^:]*):(?P<port>\d{1,5})$")
 
@@ -206,6 +207,11 @@ class EndpointLink:
             kwargs["baud"] = ep.baud
         conn = mavutil.mavlink_connection(ep.url, **kwargs)
         conn.robust_parsing = True
+        sock = getattr(conn, "port", None)
+        if ep.kind in ("udpin", "udpout") and isinstance(sock, socket.socket):
+            # 20 drones send ~2,500 datagrams/s: the default buffer overflows in a short stall
+            # of this process, and what overflows is lost (answers to our commands among them)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
         return conn
 
     def _run(self) -> None:

@@ -41,8 +41,14 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _hex(value: Any) -> str:
+    if isinstance(value, bytes | bytearray):
+        return value.hex()
+    raise TypeError(f"cannot record a {type(value).__name__}")
+
+
 def message_record(msg: Any, endpoint: str, t_s: float) -> dict[str, Any]:
-    """The JSON body of one MAVLink message as it is recorded."""
+    """The JSON body of one MAVLink message as it is recorded (cleaned when it is written)."""
     fields = msg.to_dict()
     fields.pop("mavpackettype", None)
     return {
@@ -50,7 +56,7 @@ def message_record(msg: Any, endpoint: str, t_s: float) -> dict[str, Any]:
         "endpoint": endpoint,
         "sysid": msg.get_srcSystem(),
         "compid": msg.get_srcComponent(),
-        **_clean(fields),
+        **fields,
     }
 
 
@@ -77,7 +83,11 @@ class GroundRecorder:
 
     def write(self, topic: str, record: dict[str, Any]) -> None:
         """Append one JSON record (it carries its monotonic `t_s`)."""
-        data = json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
+        try:  # fast path: finite numbers, text, lists (bytes as hex)
+            text = json.dumps(record, separators=(",", ":"), allow_nan=False, default=_hex)
+        except ValueError:  # a NaN or infinity somewhere: written as null
+            text = json.dumps(_clean(record), separators=(",", ":"))
+        data = text.encode()
         t_ns = self._offset_ns + int(record["t_s"] * 1e9)
         with self._lock:
             if self._closed:
