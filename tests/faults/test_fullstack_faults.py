@@ -375,12 +375,14 @@ def test_silent_neighbour_is_freed_after_the_timeout_and_its_cone_disappears(fau
     assert silence >= timeout, silence  # never forgotten early
     # ... and forgotten in the first control step past the timeout. Counted in steps, by the
     # daemon's own clock, not as a wall-clock bound on `silence`: a loaded machine can stall
-    # the daemon between steps, which delays the step, not the order of things.
+    # the daemon between steps, which delays the step, not the order of things. Steps that
+    # began past the timeout and sent their setpoint before the event: only the one that
+    # forgot it (a step sends first and logs its events after).
     steps = [r.data for r in faulted.records(1, {"/command"})]
     late = [
         c for c in steps if c["t_s"] - c["step_s"] > max(heard) + timeout and c["t_s"] < lost["t_s"]
     ]
-    assert not late, f"{len(late)} step(s) past the timeout still tracked neighbour 2"
+    assert len(late) <= 1, f"{len(late)} steps past the timeout before neighbour 2 was forgotten"
     assert not _estimates_of(faulted, 1, 2, lost["t_s"], math.inf)
     assert "neighbour_new" not in _kinds(events)
 
