@@ -192,3 +192,18 @@ def test_teams_campaign_keeps_the_papers_densities():
         density = n * (cell.diameter_m / 2) ** 2 / cell.arena_side_m**2
         paper = 3 * (cell.diameter_m / 2) ** 2 / 4.0**2  # 3 MAVs in the paper's 4 m arena
         assert density == pytest.approx(paper, rel=1e-4)
+
+
+def test_turning_campaign_pairs_every_rate_with_and_without_the_yaw_rate_model():
+    from pathlib import Path
+
+    from sitl_harness.batch.campaign_file import load_campaign
+
+    root = Path(__file__).resolve().parents[3]
+    turning = load_campaign(root / "configs" / "campaigns" / "turning.toml")
+    cells = {t.variant: t.cell for t in turning.tasks}
+    assert len(cells) == 8
+    for name, cell in cells.items():
+        base = cells[name.removesuffix("_yaw_rate")]
+        assert cell.sim.yaw_rate_radps == base.sim.yaw_rate_radps
+        assert brain_params(cell).yaw_rate_model == name.endswith("_yaw_rate")
