@@ -15,7 +15,7 @@ import math
 import queue
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TextIO
 
@@ -56,6 +56,7 @@ class Ground:
         out: TextIO | None = None,
         clock: Callable[[], float] = time.monotonic,
         lost_after_s: float = LOST_AFTER_S,
+        signing_keys: Mapping[str, bytes] | None = None,
     ) -> None:
         self.view = SwarmView(origin, lost_after_s)
         self.recorder = recorder
@@ -63,7 +64,11 @@ class Ground:
         self.out = out or sys.stdout
         self.clock = clock
         self._queue: queue.Queue[tuple[str, Any, float]] = queue.Queue()
-        self.links = [EndpointLink(ep, self._on_message, self._on_state) for ep in endpoints]
+        keys = signing_keys or {}  #: endpoint spec -> MAVLink 2 signing key of that link
+        self.links = [
+            EndpointLink(ep, self._on_message, self._on_state, signing_key=keys.get(ep.spec))
+            for ep in endpoints
+        ]
         self._by_name = {link.name: link for link in self.links}
         self._watchers: list[Callable[[Any, int], None]] = []
 

@@ -150,8 +150,11 @@ class EndpointLink:
         on_state: OnState | None = None,
         *,
         heartbeat_s: float = 1.0,
+        signing_key: bytes | None = None,
     ) -> None:
         self.endpoint = endpoint
+        #: MAVLink 2 signing key (32 bytes): sign what is sent, check what is heard (None: off)
+        self.signing_key = signing_key
         self.on_message = on_message
         self.on_state = on_state
         self.heartbeat_s = heartbeat_s
@@ -206,6 +209,8 @@ class EndpointLink:
             kwargs["baud"] = ep.baud
         conn = mavutil.mavlink_connection(ep.url, **kwargs)
         conn.robust_parsing = True
+        if self.signing_key is not None:  # a vehicle that enforces signing refuses the unsigned
+            conn.setup_signing(self.signing_key, sign_outgoing=True)
         return conn
 
     def _run(self) -> None:

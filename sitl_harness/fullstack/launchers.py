@@ -130,6 +130,14 @@ class Launcher:
     def daemon_connection(self, slot: DroneSlot) -> str:
         raise NotImplementedError
 
+    def ground_connection(self, slot: DroneSlot) -> str | None:
+        """The autopilot's spare MAVLink port the run's ground station connects to (None: none).
+
+        The vehicle routes between that port and its daemon's, so the companion's heartbeat,
+        texts and estimates reach the ground as they would through a real autopilot.
+        """
+        return None
+
     def arena_origin(self, slot: DroneSlot) -> dict[str, float]:
         """Where the autopilot's local-frame origin lies in the arena frame (daemon `arena`).
 
@@ -155,9 +163,11 @@ class BuiltinLauncher(Launcher):
         vehicle_seeds: Sequence[int] = (),
         extra_args: Sequence[str] = (),
         signing_key: Callable[[DroneSlot], Path | None] | None = None,
+        gcs_ports: Sequence[int] = (),
     ):
         super().__init__(ctx)
         self.ports = list(mavlink_ports)
+        self.gcs_ports = list(gcs_ports)  #: each vehicle's second (GCS) port; () for none
         self.flavour = flavour
         self.seeds = list(vehicle_seeds)
         self.extra_args = list(extra_args)
@@ -170,6 +180,9 @@ class BuiltinLauncher(Launcher):
     def daemon_connection(self, slot: DroneSlot) -> str:
         return f"tcp:127.0.0.1:{self.ports[slot.index]}"
 
+    def ground_connection(self, slot: DroneSlot) -> str | None:
+        return f"tcp:127.0.0.1:{self.gcs_ports[slot.index]}" if self.gcs_ports else None
+
     def arena_origin(self, slot: DroneSlot) -> dict[str, float]:
         return {"origin_north_m": 0.0, "origin_east_m": 0.0}
 
@@ -178,6 +191,7 @@ class BuiltinLauncher(Launcher):
             "vehicle",
             "--flavour", self.flavour,
             "--mavlink", self.vehicle_endpoint(slot),
+            *(["--gcs", f"tcpin:127.0.0.1:{self.gcs_ports[slot.index]}"] if self.gcs_ports else []),
             "--id", str(slot.node_id),
             "--home", f"{slot.home_ne_m[0]:.3f},{slot.home_ne_m[1]:.3f}",
             "--yaw", f"{math.degrees(slot.yaw_rad):.1f}",
@@ -233,6 +247,11 @@ class ArduPilotLauncher(Launcher):
 
     def daemon_connection(self, slot: DroneSlot) -> str:
         return f"tcp:127.0.0.1:{self.mavlink_port(slot)}"
+
+    def ground_connection(self, slot: DroneSlot) -> str | None:
+        """SERIAL2 (5763 + 10 i, MAVLink 2 by default): SERIAL1 (5762 + 10 i) feeds the truth
+        bridge; ArduPilot routes the companion's messages from SERIAL0 to both."""
+        return f"tcp:127.0.0.1:{self.mavlink_port(slot) + 3}"
 
     def autopilot_children(self, slot: DroneSlot) -> list[ChildSpec]:
         lat, lon = ne_to_lat_lon(*slot.home_ne_m, origin=self.origin)

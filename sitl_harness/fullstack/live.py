@@ -1,31 +1,29 @@
-"""Live terminal status of a full-stack run: per drone mode, rule, estimated vs true neighbours.
+"""Live terminal status of a full-stack run: per drone mode, companion, estimated vs true.
 
 `status_lines` is a pure function from a snapshot to text lines (tested on its own). `LiveView`
 redraws that block in place on a TTY (ANSI cursor moves) and degrades to one plain line every
-`plain_interval_s` when the output is a pipe or a file (CI logs stay readable).
+`plain_interval_s` when the output is a pipe or a file (CI logs stay readable), and at once when
+the phase changes (so "all drones airborne" never follows a line from the ground).
 
-The true range/bearing come from the truth poses (bearing in the observer's body frame: 0 ahead,
-positive to the right). The daemons publish no status topic: their mode, rule and estimates are
-read from their MCAP flight logs as those grow (`FlightLogTail`, up to one flush interval late),
-and show as `?` until a daemon has logged them.
+What the drones say comes from the run's ground station (`ground.app.Ground` on each vehicle's
+GCS port, as a field team sees it): the vehicle's mode, the companion's state (its HEARTBEAT)
+and its estimates of each neighbour (NAMED_VALUE_FLOAT, about 1 Hz); `ground_status` turns the
+ground's `SwarmView` into the status mapping `drone_views` takes. Heights, speeds and the true
+range/bearing come from the truth poses (bearing in the observer's body frame: 0 ahead, positive
+to the right). What the ground has not heard yet shows as `?`.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TextIO
 
+from ground.view import SwarmView
 from sitl_harness.truth import TruthPose
-
-_MAGIC_BYTES = 8
-_OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x04, 0x05, 0x06
 
 
 @dataclass(frozen=True)
@@ -47,7 +45,7 @@ class DroneView:
     mode: str
     height_m: float | None
     speed_mps: float | None
-    rule: str | None
+    companion: str | None  #: the companion's state as the ground hears it (standby, active, ...)
     neighbours: tuple[NeighbourView, ...] = field(default=())
 
 
@@ -65,8 +63,8 @@ def drone_views(
 ) -> list[DroneView]:
     """Build the rows from the latest truth per node and the daemons' latest status (if any).
 
-    A status is a mapping with optional `mode`, `rule` and `estimates`
-    ({neighbour node: {"range_m": .., "bearing_rad": ..}}).
+    A status is a mapping with optional `mode`, `companion` and `estimates`
+    ({neighbour node: {"range_m": .., "bearing_rad": ..}}), as `ground_status` makes it.
     """
     status = status or {}
     views = []
@@ -94,11 +92,30 @@ def drone_views(
                 mode=mode,
                 height_m=None if pose is None else pose.height_m,
                 speed_mps=None if pose is None else math.hypot(pose.vn_mps, pose.ve_mps),
-                rule=str(st["rule"]) if st.get("rule") is not None else None,
+                companion=str(st["companion"]) if st.get("companion") is not None else None,
                 neighbours=tuple(neighbours),
             )
         )
     return views
+
+
+def ground_status(view: SwarmView, nodes: Sequence[str]) -> dict[str, dict[str, object]]:
+    """What the ground heard of each drone (node name = MAVLink system id), for `drone_views`."""
+    status: dict[str, dict[str, object]] = {}
+    for node in nodes:
+        v = view.vehicles.get(int(node))
+        if v is None:
+            continue
+        st: dict[str, object] = {"mode": v.mode if v.mode != "-" else None}
+        if v.companion is not None:
+            st["companion"] = "LOST" if v.companion.lost else v.companion.state
+            st["estimates"] = {
+                str(nid): {"range_m": e.range_m, "bearing_rad": e.bearing_rad}
+                for nid, e in v.companion.estimates.items()
+                if e.complete
+            }
+        status[node] = st
+    return status
 
 
 def _num(value: object) -> float | None:
@@ -106,8 +123,11 @@ def _num(value: object) -> float | None:
 
 
 def _fmt(value: float | None, fmt: str) -> str:
-    """`value` formatted, or a `?` padded to the same width when unknown."""
-    return "?".rjust(len(format(0.0, fmt))) if value is None else format(value, fmt)
+    """`value` formatted (never as -0.0), or a `?` padded to the same width when unknown."""
+    if value is None:
+        return "?".rjust(len(format(0.0, fmt)))
+    text = format(value, fmt)
+    return format(0.0, fmt) if float(text) == 0.0 else text
 
 
 def _deg(value_rad: float | None) -> float | None:
@@ -133,7 +153,7 @@ def status_lines(
     for v in views:
         lines.append(
             f"  drone {v.node:>3}  {v.mode:<10} h={_fmt(v.height_m, '4.2f')} m"
-            f"  v={_fmt(v.speed_mps, '4.2f')} m/s  rule={v.rule or '?'}"
+            f"  v={_fmt(v.speed_mps, '4.2f')} m/s  companion={v.companion or '?'}"
         )
         if wide:
             for n in v.neighbours:
@@ -150,7 +170,9 @@ def plain_line(
     t_s: float, views: Sequence[DroneView], collisions: int, phase: str = "flying"
 ) -> str:
     """A one-line summary for logs (no cursor control)."""
-    parts = [f"{v.node}:{v.mode}/{_fmt(v.height_m, '.1f')}m/{v.rule or '?'}" for v in views]
+    parts = [
+        f"{v.node}:{v.mode}/{_fmt(v.height_m, '.1f').strip()}m/{v.companion or '?'}" for v in views
+    ]
     clock = f"t={t_s:6.1f}s" if phase == "flying" else f"{phase} {t_s:.0f}s"
     return f"[sim {clock}] " + " ".join(parts) + f" collisions={collisions}"
 
@@ -174,6 +196,7 @@ class LiveView:
         self.max_lines = max_lines
         self._drawn = 0
         self._last_plain: float | None = None
+        self._last_phase: str | None = None
 
     def update(
         self,
@@ -188,7 +211,12 @@ class LiveView:
             return
         if self.mode == "plain":
             now = time.monotonic()
-            if self._last_plain is None or now - self._last_plain >= self.plain_interval_s:
+            new_phase, self._last_phase = phase != self._last_phase, phase
+            if (
+                new_phase
+                or self._last_plain is None
+                or now - self._last_plain >= self.plain_interval_s
+            ):
                 self._last_plain = now
                 print(plain_line(t_s, views, collisions, phase), file=self.stream, flush=True)
             return
@@ -211,90 +239,3 @@ class LiveView:
             self.stream.write(f"\x1b[{self._drawn}F\x1b[J")
             self._drawn = 0
         print(text, file=self.stream, flush=True)
-
-
-class FlightLogTail:
-    """Follows a growing MCAP flight log: each `poll` parses the records completed since the last.
-
-    Only whole records are parsed (a chunk being written is left for the next poll), so reading
-    a file that a daemon is appending to is safe and costs only the new bytes.
-    """
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.pos = _MAGIC_BYTES
-        self.topics: dict[int, str] = {}
-        self.errors = 0
-
-    def poll(self, topics: set[str] | None = None) -> list[tuple[str, dict]]:
-        """New (topic, message) pairs, in file order."""
-        try:
-            with open(self.path, "rb") as fh:
-                fh.seek(self.pos)
-                data = fh.read()
-        except FileNotFoundError:
-            return []
-        out: list[tuple[str, dict]] = []
-        off = 0
-        while off + 9 <= len(data):
-            opcode = data[off]
-            length = int.from_bytes(data[off + 1 : off + 9], "little")
-            if off + 9 + length > len(data):
-                break  # the rest is still being written
-            body = data[off + 9 : off + 9 + length]
-            off += 9 + length
-            try:
-                self._record(opcode, body, length, out, topics)
-            except Exception:  # a damaged record must not stop the live view
-                self.errors += 1
-        self.pos += off
-        return out
-
-    def _record(
-        self, opcode: int, body: bytes, length: int, out: list, topics: set[str] | None
-    ) -> None:
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Chunk, Message
-        from mcap.stream_reader import breakup_chunk
-
-        if opcode == _OP_CHUNK:
-            records = breakup_chunk(Chunk.read(ReadDataStream(io.BytesIO(body))))
-        elif opcode == _OP_CHANNEL:
-            records = [Channel.read(ReadDataStream(io.BytesIO(body)))]
-        elif opcode == _OP_MESSAGE:
-            records = [Message.read(ReadDataStream(io.BytesIO(body)), length)]
-        else:
-            return
-        for rec in records:
-            if isinstance(rec, Channel):
-                self.topics[rec.id] = rec.topic
-            elif isinstance(rec, Message):
-                topic = self.topics.get(rec.channel_id)
-                if topic is not None and (topics is None or topic in topics):
-                    out.append((topic, json.loads(rec.data)))
-
-
-class DaemonStatus:
-    """The latest mode, rule and estimates of every daemon, from their flight logs."""
-
-    TOPICS = {"/own_state", "/command", "/estimate"}
-
-    def __init__(self, logs: Mapping[str, Path]):
-        self.tails = {node: FlightLogTail(path) for node, path in logs.items()}
-        self.status: dict[str, dict] = {node: {"estimates": {}} for node in logs}
-
-    def poll(self) -> dict[str, dict]:
-        """Read what the daemons logged since the last poll; returns the status per node."""
-        for node, tail in self.tails.items():
-            st = self.status[node]
-            for topic, msg in tail.poll(self.TOPICS):
-                if topic == "/own_state" and msg.get("mode"):
-                    st["mode"] = msg["mode"]
-                elif topic == "/command":
-                    st["rule"] = msg.get("rule")
-                elif topic == "/estimate" and "sender_id" in msg:
-                    st["estimates"][str(msg["sender_id"])] = {
-                        "range_m": msg.get("range_m"),
-                        "bearing_rad": msg.get("bearing_rad"),
-                    }
-        return self.status

@@ -263,12 +263,18 @@ class Supervisor:
                 f"{exc}; its last log lines:\n{last or '    | (no output)'}"
             ) from None
 
-    def stop(self) -> list[ChildExit]:
-        """Stop every child, highest stage first; a second Ctrl-C escalates to SIGKILL."""
+    def stop(self, after_stage: Callable[[int], None] | None = None) -> list[ChildExit]:
+        """Stop every child, highest stage first; a second Ctrl-C escalates to SIGKILL.
+
+        `after_stage(stage)` runs once each stage has stopped (e.g. to let go of a link to the
+        next stage's children before they go).
+        """
         stages = sorted({c.spec.stage for c in self.children}, reverse=True)
         try:
             for stage in stages:
                 self._stop_group([c for c in self.children if c.spec.stage == stage])
+                if after_stage is not None:
+                    after_stage(stage)
         except KeyboardInterrupt:
             log.warning("interrupted during shutdown: killing every child")
             self._kill_all()

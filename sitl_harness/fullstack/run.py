@@ -2,7 +2,11 @@
 
 One run (`run_sim`): a zenoh router in this process (which also records ground truth), the air
 node, one autopilot per drone (see `sitl_harness.fullstack.launchers`) and one companion daemon
-per drone (`swarmlink fly` with a generated config), each in its own supervised process. Every
+per drone (`swarmlink fly` with a generated config), each in its own supervised process, and a
+ground station (`ground.app.Ground`, what `swarmlink ground` runs) in this process, connected to
+every autopilot's spare (GCS) MAVLink port: the companions' heartbeats, status texts and
+estimates reach it through the autopilots' routing, as on a field, and the live view shows what
+it heard (optionally also served to Foxglove, `foxglove=HOST:PORT`). Every
 drone takes off to `takeoff_height_m` in guided/offboard mode from a corner and flies the room
 task of the paper's sec. 5.1; ground truth is watched for collisions and arena exits. At the
 duration (or a collision with `stop_on_collision`, a child crash, or Ctrl-C/SIGTERM) everything
@@ -15,6 +19,7 @@ is stopped in order (daemons, then autopilots, then the air node) and DIR receiv
                       vehicle, each drone's MAVLink signing key mavlinkN.key (mode 0600)
     droneN.mcap       each daemon's flight log (estimates, commands, rules, events)
     truth.mcap        every truth pose the vehicles published
+    ground.mcap       everything the ground station heard (`swarmlink ground report` reads it)
     metrics.json      `ground.metrics.run_metrics` of the run (+ run facts)
     report.png        trajectories, range/bearing error per pair, rule timeline
     logs/NAME.log     every child's output
@@ -42,16 +47,21 @@ from typing import Any, TextIO
 
 import zenoh
 
+from companion.autopilot.signing import load_signing_key
 from companion.config import CompanionConfig, drone_config, write_config
 from companion.configfile import merge_overrides
 from companion.errors import ConfigError
+from ground.app import Ground
+from ground.endpoints import parse_endpoint
+from ground.errors import GroundError
 from ground.metrics import SquareArena
+from ground.record import GroundRecorder
 from sitl_harness.air import READY_LINE, AirConfig, air_argv
 from sitl_harness.channel import ChannelParams
 from sitl_harness.errors import HarnessError, ScenarioError, SimError
 from sitl_harness.fullstack import launchers
 from sitl_harness.fullstack.launchers import DroneSlot, Launcher, start_positions
-from sitl_harness.fullstack.live import DaemonStatus, LiveView, drone_views
+from sitl_harness.fullstack.live import LiveView, drone_views, ground_status
 from sitl_harness.fullstack.outputs import write_outputs
 from sitl_harness.fullstack.processes import (
     ChildCrashed,
@@ -101,24 +111,54 @@ AIRBORNE_SHARE = 0.8
 #: what a run writes into DIR (removed when a new run reuses the directory)
 PREVIOUS_OUTPUTS = (
     "scenario.toml", "seeds.json", "metrics.json", "report.png", "truth.mcap", "drone*.mcap",
-    "configs", "logs", "keys", "ardupilot", "px4",
+    "ground.mcap", "configs", "logs", "keys", "ardupilot", "px4",
 )  # fmt: skip
 #: with stop_on_collision, truth is still recorded this long after the contact was seen
 COLLISION_TAIL_S = 0.5
-#: how often the live view reads the daemons' growing flight logs
-STATUS_POLL_S = 0.5
+#: supervisor stages: the air node, the autopilots, the daemons (stopped in reverse)
+AIR_STAGE, AUTOPILOT_STAGE, DAEMON_STAGE = 0, 1, 2
 
 
-def run_sim(scenario: Scenario, out_dir: Path, stream: TextIO | None = None) -> SimResult:
-    """Run one full-stack simulation; always stops every child and writes what was recorded."""
-    return SwarmRun(scenario, Path(out_dir), stream if stream is not None else sys.stdout).run()
+def run_sim(
+    scenario: Scenario, out_dir: Path, stream: TextIO | None = None, foxglove: str | None = None
+) -> SimResult:
+    """Run one full-stack simulation; always stops every child and writes what was recorded.
+
+    `foxglove` ("HOST:PORT", "" for the default 127.0.0.1:8765) also serves the ground's live
+    view to Foxglove while the run flies.
+    """
+    stream = stream if stream is not None else sys.stdout
+    return SwarmRun(scenario, Path(out_dir), stream, foxglove=foxglove).run()
+
+
+class _MessageLines:
+    """A text stream whose lines go to `LiveView.message` (the ground's events, above the block)."""
+
+    def __init__(self, live: LiveView) -> None:
+        self.live = live
+        self._partial = ""
+
+    def write(self, text: str) -> int:
+        *lines, self._partial = (self._partial + text).split("\n")
+        for line in lines:
+            self.live.message(line)
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return False
 
 
 class SwarmRun:
     """One run: start in order, watch, stop in reverse order, write the outputs."""
 
-    def __init__(self, scenario: Scenario, out_dir: Path, stream: TextIO):
+    def __init__(
+        self, scenario: Scenario, out_dir: Path, stream: TextIO, foxglove: str | None = None
+    ):
         self.sc = scenario
+        self.foxglove = foxglove
         self.out_dir = out_dir
         self.stream = stream
         homes = start_positions(
@@ -134,8 +174,7 @@ class SwarmRun:
         self.left_arena: set[str] = set()
         self.timing_s: dict[str, float | None] = {}
         self.supervisor: Supervisor | None = None  #: while the run is on (tests peek at PIDs)
-        self.status: DaemonStatus | None = None  #: once the daemons run
-        self._status_polled_s = -math.inf
+        self.ground: Ground | None = None  #: the run's ground station, once the autopilots run
         # a bad [daemon] table must fail here, before any process starts
         check = _PlaceholderLauncher(launchers.LaunchContext(scenario.swarm, "", out_dir))
         self.daemon_config(self.slots[0], check, "tcp/127.0.0.1:7447", False)
@@ -172,6 +211,8 @@ class SwarmRun:
         result = SimResult(self.out_dir, exit_code=0)
         sup = self.supervisor = Supervisor(self.out_dir / "logs")
         router = recorder = None
+        ground_rec: GroundRecorder | None = None
+        fox: Any = None
         t0: float | None = None
         t_start = time.monotonic()
         cpu_start = time.process_time()
@@ -185,6 +226,10 @@ class SwarmRun:
                 launcher = self._launcher(endpoint)
                 self._start_air(sup, endpoint)
                 self._start_autopilots(sup, launcher, recorder)
+                ground_rec = GroundRecorder(self.out_dir / "ground.mcap")
+                self.files["ground"] = ground_rec.path
+                fox = self._open_foxglove()
+                self._start_ground(launcher, ground_rec, fox)
                 self._start_daemons(sup, launcher, endpoint)
                 t0 = self._wait_airborne(sup, recorder, launcher.takeoff_timeout_s, t_start)
                 result.ended_by = self._fly(sup, recorder, t0)
@@ -203,11 +248,16 @@ class SwarmRun:
                 self.live.message(f"the run failed unexpectedly: {exc!r}")
             finally:
                 t_end = time.monotonic()
-                try:
-                    exits = sup.stop()
+                try:  # the ground hangs up once the daemons stopped (their last words recorded)
+                    exits = sup.stop(after_stage=self._close_ground_after)
                 except KeyboardInterrupt:
                     exits = sup.exits  # a second Ctrl-C: the children were killed
                     result.ended_by, result.exit_code = "interrupted", 130
+                self._close_ground_after(DAEMON_STAGE)
+                if fox is not None:
+                    fox.close()
+                if ground_rec is not None:
+                    ground_rec.close()
                 if recorder is not None:
                     recorder.close()
                 if router is not None:
@@ -273,10 +323,55 @@ class SwarmRun:
         extra = ["--rate-hz", f"{v.rate_hz:g}", "--truth-rate-hz", f"{v.truth_rate_hz:g}"]
         if v.noise:
             extra += ["--noise", v.noise]
+        ports = free_ports(2 * self.sc.drones)  # each vehicle: the daemon's port and a GCS port
         return launchers.BuiltinLauncher(
-            ctx, free_ports(self.sc.drones), v.flavour, self.seeds["vehicles"], extra,
-            signing_key=self.signing_key_path,
+            ctx, ports[: self.sc.drones], v.flavour, self.seeds["vehicles"], extra,
+            gcs_ports=ports[self.sc.drones :], signing_key=self.signing_key_path,
         )  # fmt: skip
+
+    def _close_ground_after(self, stage: int) -> None:
+        """Close the ground's links once the daemons are down, before the autopilots stop."""
+        if stage <= DAEMON_STAGE and self.ground is not None:
+            self.ground.close()
+            self.ground = None
+
+    def _open_foxglove(self) -> Any:
+        if self.foxglove is None:
+            return None
+        from ground.foxglove_view import FoxgloveView, parse_host_port
+
+        try:
+            host, port = parse_host_port(self.foxglove)
+            fox = FoxgloveView(host, port, diameter_m=self.sc.diameter_m, arena_m=self.sc.arena_m)
+        except (ValueError, GroundError, OSError, RuntimeError) as exc:
+            msg = f"--foxglove {self.foxglove!r}: cannot serve the live view: {exc}"
+            raise SimError(msg) from None
+        self.live.message(f"Foxglove: {fox.url} (open it in Foxglove: {fox.app_url()})")
+        return fox
+
+    def _start_ground(self, launcher: Launcher, recorder: GroundRecorder, fox: Any) -> None:
+        """The run's ground station on each autopilot's GCS port (signed like the daemon's link)."""
+        endpoints, keys = [], {}
+        for slot in self.slots:
+            spec = launcher.ground_connection(slot)
+            if spec is None:
+                continue
+            ep = parse_endpoint(spec)
+            endpoints.append(ep)
+            key_file = self.signing_key_path(slot)
+            if key_file is not None:
+                keys[ep.spec] = load_signing_key(key_file)
+        if not endpoints:
+            self.live.message(f"no ground link: the {launcher.name} launcher has no spare port")
+        self.ground = Ground(
+            endpoints, recorder=recorder, foxglove=fox, out=_MessageLines(self.live),  # type: ignore[arg-type]
+            signing_keys=keys,
+        ).start()  # fmt: skip
+        self.live.message(
+            "ground station on "
+            + (", ".join(ep.spec for ep in endpoints) or "nothing")
+            + f" -> {recorder.path.name}"
+        )
 
     def _start_air(self, sup: Supervisor, endpoint: str) -> None:
         c = self.sc.channel
@@ -410,26 +505,25 @@ class SwarmRun:
                 ChildSpec(
                     f"daemon{slot.node_id}",
                     argv,
-                    stage=2,
+                    stage=DAEMON_STAGE,
                     stop_timeout_s=15.0,
                     dump_stacks_on_hang=True,
                 )
             )
-        self.status = DaemonStatus(
-            {s.name: self.out_dir / f"drone{s.node_id}.mcap" for s in self.slots}
-        )
         self.live.message(f"started {self.sc.drones} companion daemon(s); taking off")
 
     def _wait_airborne(
         self, sup: Supervisor, recorder: TruthRecorder, timeout_s: float, t_start: float
     ) -> float:
         height = AIRBORNE_SHARE * self.sc.takeoff_height_m
+        seen: dict[str, TruthPose] = {}
 
         def airborne() -> bool:
-            latest = recorder.latest()
-            self._show(latest, time.monotonic() - t_start, "taking off")
+            seen.clear()
+            seen.update(recorder.latest())  # one snapshot: what is shown is what is judged
+            self._show(seen, time.monotonic() - t_start, "taking off")
             return all(
-                n in latest and latest[n].armed and latest[n].height_m >= height for n in self.nodes
+                n in seen and seen[n].armed and seen[n].height_m >= height for n in self.nodes
             )
 
         try:
@@ -447,8 +541,10 @@ class SwarmRun:
 
             state = ", ".join(describe(n) for n in self.nodes)
             raise ChildNotReady(f"{exc} ({state}; see logs/daemonN.log)") from None
+        self._show(seen, time.monotonic() - t_start, "airborne")  # a fresh line, then the news
+        heights = ", ".join(f"{seen[n].height_m:.2f}" for n in self.nodes)
         self.live.message(
-            f"all {self.sc.drones} drones airborne; flying the room task for "
+            f"all {self.sc.drones} drones airborne ({heights} m); flying the room task for "
             f"{self.sc.duration_s:g} s"
         )
         return time.monotonic()
@@ -497,12 +593,11 @@ class SwarmRun:
 
     def _show(self, latest: Mapping[str, TruthPose], t_s: float, phase: str = "flying") -> None:
         status = None
-        if self.status is not None:
-            now = time.monotonic()
-            if now - self._status_polled_s >= STATUS_POLL_S:
-                self._status_polled_s = now
-                self.status.poll()
-            status = self.status.status
+        if self.ground is not None:
+            self.ground.step()  # what the ground heard since the last look: record, view, events
+            if self.ground.foxglove is not None:
+                self.ground.foxglove.publish(self.ground.view, self.ground.clock())
+            status = ground_status(self.ground.view, self.nodes)
         views = drone_views(self.nodes, latest, status)
         self.live.update(t_s, self.sc.duration_s, views, self.collisions_seen, phase)
 

@@ -1,4 +1,4 @@
-"""Live status: truth-derived range/bearing, estimates when known, TTY redraw vs plain lines."""
+"""Live status: truth-derived range/bearing, what the ground heard, TTY redraw vs plain lines."""
 
 from __future__ import annotations
 
@@ -7,7 +7,13 @@ import math
 
 import pytest
 
-from sitl_harness.fullstack.live import LiveView, drone_views, status_lines, true_relative
+from sitl_harness.fullstack.live import (
+    LiveView,
+    drone_views,
+    ground_status,
+    status_lines,
+    true_relative,
+)
 from sitl_harness.truth import TruthPose
 
 
@@ -29,13 +35,13 @@ def test_true_relative_is_body_frame():
 
 
 def test_rows_show_estimates_and_unknowns():
-    status = {"1": {"mode": "GUIDED", "rule": "M2", "estimates": {"2": {"range_m": 2.5,
+    status = {"1": {"mode": "GUIDED", "companion": "active", "estimates": {"2": {"range_m": 2.5,
               "bearing_rad": -1.5}}}}  # fmt: skip
     views = drone_views(["1", "2", "3", "4"], _truth(), status)
     assert [v.mode for v in views] == ["GUIDED", "armed", "disarmed", "no truth"]
     assert views[0].speed_mps == pytest.approx(0.5)
     text = "\n".join(status_lines(12.0, 60.0, views, collisions=1))
-    assert "collisions so far: 1" in text and "rule=M2" in text
+    assert "collisions so far: 1" in text and "companion=active" in text
     assert "range est  2.50 / true  3.00 m" in text
     assert "range est     ? / true  4.00 m" in text  # no estimate of drone 3 yet
     assert "bearing est   -86 / true   -90 deg" in text
@@ -65,36 +71,62 @@ def test_tty_redraws_in_place_and_plain_is_rate_limited():
         plain.update(float(k), 60.0, views, 0)
     lines = pipe.getvalue().splitlines()
     assert len(lines) == 1 and "\x1b" not in lines[0] and "1:armed/1.5m/?" in lines[0]
+    plain.update(5.0, 60.0, views, 0, phase="airborne")  # a new phase prints at once
+    plain.update(6.0, 60.0, views, 0, phase="airborne")
+    lines = pipe.getvalue().splitlines()
+    assert len(lines) == 2 and lines[1].startswith("[sim airborne 5s]")
     with pytest.raises(ValueError, match="auto|tty|plain|off"):
         LiveView(pipe, mode="fancy")
 
 
-def test_flight_log_tail_reads_a_growing_log_once(tmp_path):
-    from companion.flightlog import FlightLog
-    from sitl_harness.fullstack.live import DaemonStatus, FlightLogTail
+def _decoded(mav, msg):
+    """`msg` as a receiver decodes it (source ids, fields) from its MAVLink 2 bytes."""
+    from pymavlink.dialects.v20 import common as mavlink2
 
-    path = tmp_path / "drone1.mcap"
-    tail = FlightLogTail(path)
-    assert tail.poll() == []  # not there yet
-    log = FlightLog(path, flush_interval_s=1e9, clock_t_s=0.0)
-    status = DaemonStatus({"1": path})
-    seen = []
-    for k in range(30):
-        log.write("/command", 0.1 * k, {"vx_body_mps": 0.1, "vy_body_mps": 0.0, "vn_mps": 0.1,
-                  "ve_mps": 0.0, "yaw_rad": 0.0, "rule": "M2" if k % 2 else "NONE"})  # fmt: skip
-        log.write("/estimate", 0.1 * k, {"sender_id": 2, "x_m": 1.0, "y_m": 1.0 + k,
-                  "range_m": 2.0 + k, "bearing_rad": 0.5, "state": [0.0] * 10,
-                  "covariance": [[0.0] * 10] * 10})  # fmt: skip
-        if k % 10 == 9:
-            seen += tail.poll({"/command"})  # nothing new until a chunk is flushed
-            log.flush(0.1 * k)
-            seen += tail.poll({"/command"})
-    log.close()
-    seen += tail.poll({"/command"})
-    assert [m["t_s"] for _, m in seen] == pytest.approx([0.1 * k for k in range(30)])
-    st = status.poll()["1"]
-    assert st["rule"] == "M2" and st["estimates"]["2"]["range_m"] == 31.0
-    assert tail.errors == 0
+    rx = mavlink2.MAVLink(None)
+    (out,) = rx.parse_buffer(msg.pack(mav))
+    return out
+
+
+def test_ground_status_is_what_the_ground_heard():
+    """The live rows come from the ground's SwarmView: mode, companion state, estimates."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from ground.view import SwarmView
+
+    view = SwarmView()
+    ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    comp = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    guided_armed = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    msgs = [
+        _decoded(ap, ap.heartbeat_encode(2, 3, guided_armed, 4, 4)),  # ArduPilot GUIDED
+        _decoded(comp, comp.heartbeat_encode(18, 8, 0, 0, 4)),  # ACTIVE
+        _decoded(comp, comp.named_value_float_encode(1000, b"R2", 2.5)),
+        _decoded(comp, comp.named_value_float_encode(1000, b"B2", -45.0)),
+        _decoded(comp, comp.named_value_float_encode(1000, b"R3", 4.0)),  # no bearing yet
+    ]
+    for k, msg in enumerate(msgs):
+        view.handle(msg, "tcp:127.0.0.1:1", 10.0 + 0.01 * k)
+    status = ground_status(view, ["1", "2"])
+    assert set(status) == {"1"}  # nothing heard of drone 2
+    st = status["1"]
+    assert st["mode"] == "GUIDED" and st["companion"] == "active"
+    assert set(st["estimates"]) == {"2"}  # only complete estimates
+    assert st["estimates"]["2"]["range_m"] == pytest.approx(2.5)
+    assert st["estimates"]["2"]["bearing_rad"] == pytest.approx(math.radians(-45.0))
+    views = drone_views(["1", "2", "3"], _truth(), status)
+    text = "\n".join(status_lines(1.0, 60.0, views, 0))
+    assert "GUIDED" in text and "companion=active" in text
+    assert "range est  2.50 / true  3.00 m" in text
+
+
+def test_heights_never_show_minus_zero():
+    pose = TruthPose("1", 1.0, 0.0, 0.0, -0.001, 0.0, 0.0, 0.0, False)
+    (view,) = drone_views(["1"], {"1": pose})
+    assert "-0.0" not in "\n".join(status_lines(1.0, 60.0, [view], 0))
+    from sitl_harness.fullstack.live import plain_line
+
+    assert "1:disarmed/0.0m/?" in plain_line(1.0, [view], 0)
 
 
 def test_phase_in_header():
