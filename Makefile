@@ -27,7 +27,7 @@ test: setup
 	$(PY) -m pytest
 
 demo: setup
-	$(VENV)/bin/swarmlink sim --out out/sim
+	$(VENV)/bin/swarmlink sim --out out/sim --foxglove
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

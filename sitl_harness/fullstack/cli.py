@@ -3,11 +3,14 @@
     swarmlink sim [--scenario FILE] [--drones 3] [--arena 4] [--diameter 0.5] [--duration 60]
                   [--autopilot builtin|ardupilot|px4] [--radio rssi|uwb] [--seed S] [--out DIR]
                   [--stop-on-collision] [--no-avoidance] [--set KEY=VALUE ...]
+                  [--foxglove [HOST:PORT]]
 
 Every option is also a scenario key (configs/scenarios/default.toml lists them all); the command
 line wins over the file, `--set` reaches any key (`--set channel.loss_prob=0.2`). Exit codes:
 0 run completed, 1 a process crashed or the run could not go on, 2 bad scenario, 130
 interrupted (outputs are written in every case). The last line printed is the report's path.
+`--foxglove` serves the run's ground view (the one `swarmlink ground --foxglove` serves) to
+Foxglove while it flies; it is a way of watching, not part of the scenario.
 """
 
 from __future__ import annotations
@@ -67,6 +70,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--defaults", type=Path, help="ArduPilot parameter defaults file")
     parser.add_argument("--px4-binary", type=Path, help="PX4 SITL px4 binary")
     parser.add_argument("--live", choices=["auto", "tty", "plain", "off"], help="status display")
+    parser.add_argument(
+        "--foxglove", nargs="?", const="", default=None, metavar="HOST:PORT",
+        help="serve the ground's live view to Foxglove while the run flies (127.0.0.1:8765)",
+    )  # fmt: skip
     parser.add_argument(
         "--set",
         action="append",
@@ -138,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_BAD_SCENARIO
     out = args.out or Path("out") / time.strftime("sim-%Y%m%dT%H%M%SZ", time.gmtime())
     try:
-        result = run_sim(scenario, out)
+        result = run_sim(scenario, out, foxglove=args.foxglove)
     except HarnessError as exc:  # a bad combination found while preparing (arena too small...)
         print(f"swarmlink sim: {exc}", file=sys.stderr)
         return EXIT_BAD_SCENARIO

@@ -197,6 +197,8 @@ class LiveView:
         self._drawn = 0
         self._last_plain: float | None = None
         self._last_phase: str | None = None
+        #: a line kept under the redrawn block (e.g. the Foxglove URL while a run flies)
+        self.banner: str | None = None
 
     def update(
         self,
@@ -223,6 +225,8 @@ class LiveView:
         lines = status_lines(t_s, duration_s, views, collisions, phase=phase)
         if len(lines) > self.max_lines:
             lines = status_lines(t_s, duration_s, views, collisions, wide=False, phase=phase)
+        if self.banner:
+            lines.append(self.banner)
         out = []
         if self._drawn:
             out.append(f"\x1b[{self._drawn}F")  # cursor up to the start of the block

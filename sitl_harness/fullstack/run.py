@@ -115,6 +115,8 @@ PREVIOUS_OUTPUTS = (
 )  # fmt: skip
 #: with stop_on_collision, truth is still recorded this long after the contact was seen
 COLLISION_TAIL_S = 0.5
+#: how often the ground view is published to Foxglove (as `swarmlink ground`'s default)
+FOXGLOVE_PUBLISH_S = 0.2
 #: supervisor stages: the air node, the autopilots, the daemons (stopped in reverse)
 AIR_STAGE, AUTOPILOT_STAGE, DAEMON_STAGE = 0, 1, 2
 
@@ -175,6 +177,7 @@ class SwarmRun:
         self.timing_s: dict[str, float | None] = {}
         self.supervisor: Supervisor | None = None  #: while the run is on (tests peek at PIDs)
         self.ground: Ground | None = None  #: the run's ground station, once the autopilots run
+        self._next_publish_s = -math.inf
         # a bad [daemon] table must fail here, before any process starts
         check = _PlaceholderLauncher(launchers.LaunchContext(scenario.swarm, "", out_dir))
         self.daemon_config(self.slots[0], check, "tcp/127.0.0.1:7447", False)
@@ -346,7 +349,8 @@ class SwarmRun:
         except (ValueError, GroundError, OSError, RuntimeError) as exc:
             msg = f"--foxglove {self.foxglove!r}: cannot serve the live view: {exc}"
             raise SimError(msg) from None
-        self.live.message(f"Foxglove: {fox.url} (open it in Foxglove: {fox.app_url()})")
+        self.live.banner = f"Foxglove: {fox.url} (open it in Foxglove: {fox.app_url()})"
+        self.live.message(self.live.banner)
         return fox
 
     def _start_ground(self, launcher: Launcher, recorder: GroundRecorder, fox: Any) -> None:
@@ -595,8 +599,10 @@ class SwarmRun:
         status = None
         if self.ground is not None:
             self.ground.step()  # what the ground heard since the last look: record, view, events
-            if self.ground.foxglove is not None:
-                self.ground.foxglove.publish(self.ground.view, self.ground.clock())
+            now = self.ground.clock()
+            if self.ground.foxglove is not None and now >= self._next_publish_s:
+                self.ground.foxglove.publish(self.ground.view, now)
+                self._next_publish_s = now + FOXGLOVE_PUBLISH_S
             status = ground_status(self.ground.view, self.nodes)
         views = drone_views(self.nodes, latest, status)
         self.live.update(t_s, self.sc.duration_s, views, self.collisions_seen, phase)

@@ -1,6 +1,8 @@
 """Full-stack `swarmlink sim` runs: real processes, real MAVLink, real zenoh, the real daemons.
 
-One 3-drone run (45 s of flight) is shared by the first tests; then a no-avoidance collision,
+One 3-drone run (45 s of flight, its ground view also served to Foxglove) is shared by the first
+tests, including the ground path (ground.mcap, `swarmlink ground report`); then a no-avoidance
+collision,
 a crash of a vehicle mid-run, and Ctrl-C of the `swarmlink sim` process. Nothing here times the
 machine: waits poll for conditions with generous limits.
 """
@@ -71,12 +73,37 @@ def three_drones(tmp_path_factory):
     # of 30 s and in none of 87 of 45 s (RSSI needs longer still; the runs below fly RSSI)
     scenario = Scenario(drones=3, duration_s=FLIGHT_S, seed=3, radio="uwb", live="plain")
     stream = io.StringIO()
-    result = run_sim(scenario, out, stream)
-    return scenario, result, stream.getvalue()
+    seen: dict = {}  # what a Foxglove client received from the run's ground view
+    watcher = threading.Thread(target=_watch_foxglove, args=(stream, seen), daemon=True)
+    watcher.start()
+    result = run_sim(scenario, out, stream, foxglove="127.0.0.1:0")
+    watcher.join(5.0)
+    return scenario, result, stream.getvalue(), seen
+
+
+def _watch_foxglove(stream: io.StringIO, seen: dict) -> None:
+    """Once the run serves Foxglove and flies, subscribe to the scene and one estimate topic."""
+    import asyncio
+
+    from tests.ground.test_foxglove import _subscribe_and_receive
+
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        text = stream.getvalue()
+        url = re.search(r"Foxglove: (ws://\S+)", text)
+        if url and "airborne (" in text:
+            try:
+                topics = ["/scene", "/drone/1/estimate/2"]
+                seen.update(asyncio.run(_subscribe_and_receive(url[1], topics, 30.0)))
+            except Exception as exc:  # reported by the test that asserts on it
+                seen["error"] = repr(exc)
+            return
+        time.sleep(0.2)
+    seen["error"] = "the run never served Foxglove and flew"
 
 
 def test_three_drones_start_fly_and_stop(three_drones):
-    scenario, result, text = three_drones
+    scenario, result, text, _ = three_drones
     assert result.exit_code == 0, (result.error, text)
     assert result.ended_by == "duration"
     m = result.metrics
@@ -89,10 +116,15 @@ def test_three_drones_start_fly_and_stop(three_drones):
     for node, flown in m["distance_flown_m"].items():
         assert flown > 5.0, f"drone {node} flew only {flown:.1f} m in {FLIGHT_S} s"
     assert "all 3 drones airborne" in text
+    # the plain line printed with the news shows the heights that made it true (not -0.0 m)
+    airborne = text.split("all 3 drones airborne")[0].splitlines()[-1]
+    assert airborne.startswith("[sim airborne"), text[-3000:]
+    heights = [float(h) for h in re.findall(r":\w+/(-?[\d.]+)m/", airborne)]
+    assert len(heights) == 3 and min(heights) >= 0.8 * scenario.takeoff_height_m - 0.05, airborne
 
 
 def test_estimates_converge(three_drones):
-    _, result, _ = three_drones
+    _, result, _, _ = three_drones
     m = result.metrics
     data = load_run_arrays(result.out_dir, m["nodes"])  # from the first truth sample on
     _, bearing_err = estimate_errors(data.pos_ne_m, data.yaw_rad, data.est_rel_body_m)
@@ -110,7 +142,7 @@ def test_estimates_converge(three_drones):
 
 
 def test_avoidance_fires(three_drones):
-    _, result, _ = three_drones
+    _, result, _, _ = three_drones
     counts = result.metrics["rule_counts"]
     assert counts["M2"] > 0 and counts["NONE"] > 0
     assert sum(counts.values()) > 3 * FLIGHT_S * 5  # at least 5 setpoints/s per drone were logged
@@ -119,7 +151,7 @@ def test_avoidance_fires(three_drones):
 def test_outputs_exist_and_parse(three_drones):
     import matplotlib.image
 
-    scenario, result, _ = three_drones
+    scenario, result, _, _ = three_drones
     out = result.out_dir
     metrics = json.loads((out / "metrics.json").read_text())
     for key in ("flight_time_s", "collided", "collisions", "coverage", "pairs"):
@@ -147,6 +179,79 @@ def test_outputs_exist_and_parse(three_drones):
         assert stopped, vehicle_log[-2000:]
         received, refused, counts = int(stopped[1]), int(stopped[2]), stopped[3]
         assert refused == 0 and counts == f"signed={received}", stopped[0]
+
+
+#: `swarmlink ground report` on the run's ground.mcap against the run's metrics.json, overall
+#: RMSEs: the ground hears each companion's estimates at about 1 Hz (held up to 3 s, so with drones
+#: at 0.5 m/s a held range is up to ~1 m stale; 15 s runs measured 0.10 vs 0.20 m and 0.81 vs 0.78
+#: rad), takes positions from the vehicles' LOCAL_POSITION_NED, and spans its whole record (take-
+#: off included) where the sim starts at t0
+GROUND_RANGE_TOL_M = 0.25
+GROUND_BEARING_TOL_RAD = 0.25
+
+
+def test_the_ground_heard_every_companion_through_the_vehicles(three_drones):
+    _, result, text, _ = three_drones
+    out = result.out_dir
+    assert result.files["ground"] == out / "ground.mcap"
+    heartbeats, estimates = set(), set()
+    topics = {"/mavlink/HEARTBEAT", "/mavlink/NAMED_VALUE_FLOAT"}
+    for rec in read_flightlog(out / "ground.mcap", topics):
+        d = rec.data
+        if d["compid"] != 191:
+            continue
+        if rec.topic.endswith("HEARTBEAT"):
+            heartbeats.add(d["sysid"])
+        elif d["name"][:1] in ("R", "B") and d["name"][1:].isdigit():
+            estimates.add((d["sysid"], int(d["name"][1:]), d["name"][0]))
+    # every companion's heartbeat, and its range and bearing of each neighbour, came through
+    # the vehicle's routing (companion port -> GCS port) to the ground
+    assert heartbeats == {1, 2, 3}
+    want = {(rx, tx, f) for rx in (1, 2, 3) for tx in (1, 2, 3) if rx != tx for f in "RB"}
+    assert estimates == want
+    # the live lines are the ground's view: vehicle mode and companion state as it heard them
+    for node in ("1", "2", "3"):
+        assert f" {node}:GUIDED/" in text and re.search(rf" {node}:GUIDED/[\d.]+m/active", text)
+
+
+def test_ground_report_of_the_run_matches_its_metrics(three_drones, tmp_path):
+    scenario, result, _, _ = three_drones
+    out = result.out_dir
+    report_dir = tmp_path / "ground-report"
+    done = subprocess.run(
+        [sys.executable, "-m", "swarmlink", "ground", "report", str(out / "ground.mcap"),
+         "--out", str(report_dir), "--arena-m", f"{scenario.arena_m:g}",
+         "--diameter-m", f"{scenario.diameter_m:g}", "--no-plots"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    report = json.loads((report_dir / "report.json").read_text())
+    metrics = json.loads((out / "metrics.json").read_text())
+    metric_keys = {"flight_time_s", "collided", "collisions", "coverage", "range_rmse_m",
+                   "bearing_rmse_rad", "convergence_time_s", "pairs"}  # fmt: skip
+    assert metric_keys <= set(metrics) and metric_keys <= set(report)
+    assert set(report["pairs"][0]) == set(metrics["pairs"][0])
+    pairs = lambda m: {(q["rx_node"], q["tx_node"]) for q in m["pairs"]}  # noqa: E731
+    assert pairs(report) == {(int(a), int(b)) for a, b in pairs(metrics)}
+    assert all(q["samples"] > 100 for q in report["pairs"]), report["pairs"]
+    assert report["collided"] == metrics["collided"]
+    assert report["flight_time_s"] >= metrics["recorded_s"] - 1.0  # it heard the whole flight
+    assert report["range_rmse_m"] == pytest.approx(metrics["range_rmse_m"], abs=GROUND_RANGE_TOL_M)
+    assert report["bearing_rmse_rad"] == pytest.approx(
+        metrics["bearing_rmse_rad"], abs=GROUND_BEARING_TOL_RAD
+    )
+
+
+def test_foxglove_showed_the_run(three_drones):
+    """`swarmlink sim --foxglove`: a foxglove.sdk.v1 client got the scene and an estimate."""
+    _, _, text, seen = three_drones
+    assert "Foxglove: ws://127.0.0.1:" in text
+    assert "error" not in seen, seen.get("error")
+    channels, messages = seen["channels"], seen["messages"]
+    assert channels["/scene"]["schemaName"] == "foxglove.SceneUpdate"
+    assert len(messages["/scene"]) > 50  # three drones, their estimates, the arena
+    estimate = json.loads(messages["/drone/1/estimate/2"])  # drone 1's estimate of drone 2
+    assert estimate["range_m"] > 0 and estimate["true_range_m"] is not None
 
 
 def test_no_avoidance_collides_where_truth_says(tmp_path):

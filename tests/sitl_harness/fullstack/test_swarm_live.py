@@ -63,6 +63,9 @@ def test_tty_redraws_in_place_and_plain_is_rate_limited():
     assert "\x1b[" in out and out.count("swarmlink sim") == 2
     live.message("child crashed")
     assert tty.getvalue().endswith("child crashed\n")
+    live.banner = "Foxglove: ws://127.0.0.1:8765"
+    live.update(3.0, 60.0, views, 0)
+    assert tty.getvalue().endswith("Foxglove: ws://127.0.0.1:8765\x1b[K\n")  # under the block
 
     pipe = io.StringIO()
     plain = LiveView(pipe, plain_interval_s=3600)
