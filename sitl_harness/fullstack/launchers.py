@@ -5,15 +5,17 @@ processes that simulate its autopilot (and, for real SITLs, a truth bridge publi
 on zenoh for the air node), plus the MAVLink connection string its daemon uses:
 
 - `builtin`: `swarmlink vehicle` (sitl_harness/vehicle.py), one process per drone, MAVLink on a
-  free loopback port, truth published by the vehicle itself.
+  free loopback port, a second (GCS) port for the run's ground station (`gcs_ports`; it routes
+  between the two as ArduPilot does), truth published by the vehicle itself.
 - `ardupilot`: stock ArduPilot Copter SITL (`arducopter`), instance `-I i`, MAVLink on TCP
   5760 + 10 i (SERIAL0, its first port: it boots once a client connects there), truth read by a
-  bridge from its spare port 5762 + 10 i (SERIAL1), each instance in its own working directory
+  bridge from its spare port 5762 + 10 i (SERIAL1), the ground station on 5763 + 10 i (SERIAL2),
+  each instance in its own working directory
   (eeprom.bin), `--sysid` = swarm id, homes at the arena corners converted to lat/lon around one
   shared origin. See FACTS.md for its start-up timing (about 42 s before GUIDED arming).
 - `px4`: PX4 SITL with its SIH model (`px4 -i i`), MAVLink onboard link UDP 14540 + i for the
-  daemon; truth through a bridge on its GCS link (the bridge sends to UDP 18570 + i first).
-  Untested here: no PX4 build was available.
+  daemon; truth through a bridge on its GCS link (the bridge sends to UDP 18570 + i first), so
+  no ground link. Untested here: no PX4 build was available.
 
 Start positions: `start_positions` spreads the drones over the corners (then evenly around the
 perimeter) of the square arena whose south-west corner is the origin (like

@@ -19,6 +19,7 @@ import zenoh
 from sitl_harness.errors import ParameterError
 from sitl_harness.fullstack.launchers import (
     ArduPilotLauncher,
+    BuiltinLauncher,
     DroneSlot,
     LaunchContext,
     Px4Launcher,
@@ -51,6 +52,7 @@ def test_ardupilot_command_lines(tmp_path):
     assert sitl.cwd == tmp_path / "ardupilot" / "instance2" and sitl.cwd.is_dir()
     assert launcher.daemon_connection(slot) == "tcp:127.0.0.1:5780"
     assert "tcp:127.0.0.1:5782" in bridge.argv  # its spare serial port
+    assert launcher.ground_connection(slot) == "tcp:127.0.0.1:5783"  # SERIAL2: the ground's
     assert launcher.arena_origin(slot) == {"origin_north_m": 3.6, "origin_east_m": 0.4}
     assert not launcher.truth_before_daemons  # it boots only once its daemon connects
     with pytest.raises(ParameterError, match="PX4 SITL binary"):
@@ -68,6 +70,20 @@ def test_px4_command_lines(tmp_path):
     assert sitl.env["PX4_SIM_MODEL"] == "sihsim_quadx" and sitl.cwd.is_dir()
     assert launcher.daemon_connection(slot) == "udpin://0.0.0.0:14541"
     assert launcher.backend == "mavsdk" and "udpout:127.0.0.1:18571" in bridge.argv
+    assert launcher.ground_connection(slot) is None  # its GCS link feeds the truth bridge
+
+
+def test_builtin_vehicle_gets_a_gcs_port_for_the_ground(tmp_path):
+    ctx = LaunchContext("s", "tcp/127.0.0.1:7447", tmp_path)
+    slot = DroneSlot(1, 2, (0.4, 3.6), 0.0)
+    launcher = BuiltinLauncher(ctx, [5001, 5002], gcs_ports=[6001, 6002])
+    (vehicle,) = launcher.autopilot_children(slot)
+    argv = list(vehicle.argv)
+    assert argv[argv.index("--gcs") + 1] == "tcpin:127.0.0.1:6002"
+    assert launcher.ground_connection(slot) == "tcp:127.0.0.1:6002"
+    assert launcher.daemon_connection(slot) == "tcp:127.0.0.1:5002"
+    (bare,) = BuiltinLauncher(ctx, [5001, 5002]).autopilot_children(slot)
+    assert "--gcs" not in bare.argv
 
 
 def test_truth_bridge_publishes_a_vehicle_pose(tmp_path):
@@ -122,6 +138,11 @@ def test_ardupilot_swarm_flies(tmp_path):  # pragma: no cover - needs the binary
     assert result.exit_code == 0, (result.error, stream.getvalue())
     assert all(v > 3.0 for v in result.metrics["distance_flown_m"].values())
     assert time.monotonic() - start < 600
+    # the ground link on SERIAL2: each companion's heartbeat, routed by ArduPilot from SERIAL0
+    from companion.flightlog import read_flightlog
+
+    records = read_flightlog(tmp_path / "run" / "ground.mcap", {"/mavlink/HEARTBEAT"})
+    assert {r.data["sysid"] for r in records if r.data["compid"] == 191} == {1, 2}
 
 
 @pytest.mark.skipif(not os.environ.get("SWARMLINK_PX4_BIN"), reason="no PX4 SITL")
