@@ -182,12 +182,14 @@ def test_outputs_exist_and_parse(three_drones):
 
 
 #: `swarmlink ground report` on the run's ground.mcap against the run's metrics.json, overall
-#: RMSEs: the ground hears each companion's estimates at about 1 Hz (held up to 3 s, so with drones
-#: at 0.5 m/s a held range is up to ~1 m stale; 15 s runs measured 0.10 vs 0.20 m and 0.81 vs 0.78
-#: rad), takes positions from the vehicles' LOCAL_POSITION_NED, and spans its whole record (take-
-#: off included) where the sim starts at t0
-GROUND_RANGE_TOL_M = 0.25
-GROUND_BEARING_TOL_RAD = 0.25
+#: RMSEs. The ground hears each companion's estimates once a second; at the report's defaults it
+#: holds one for up to 3 s, and a held range goes stale as the drones move (0.5 m/s each):
+#: measured 0.21 vs 0.09 m (45 s flight), 0.24 vs 0.09 m (30 s). Counted only while fresh
+#: (`--rate-hz 50 --max-age-s 0.1`) the same record gave 0.098 vs 0.093 m and 0.488 vs 0.484 rad.
+GROUND_HELD_RANGE_TOL_M = 0.3
+GROUND_HELD_BEARING_TOL_RAD = 0.25
+GROUND_FRESH_RANGE_TOL_M = 0.05
+GROUND_FRESH_BEARING_TOL_RAD = 0.1
 
 
 def test_the_ground_heard_every_companion_through_the_vehicles(three_drones):
@@ -214,32 +216,42 @@ def test_the_ground_heard_every_companion_through_the_vehicles(three_drones):
         assert f" {node}:GUIDED/" in text and re.search(rf" {node}:GUIDED/[\d.]+m/active", text)
 
 
-def test_ground_report_of_the_run_matches_its_metrics(three_drones, tmp_path):
-    scenario, result, _, _ = three_drones
-    out = result.out_dir
-    report_dir = tmp_path / "ground-report"
+def _ground_report(record: Path, out_dir: Path, *args: str) -> dict:
     done = subprocess.run(
-        [sys.executable, "-m", "swarmlink", "ground", "report", str(out / "ground.mcap"),
-         "--out", str(report_dir), "--arena-m", f"{scenario.arena_m:g}",
-         "--diameter-m", f"{scenario.diameter_m:g}", "--no-plots"],
+        [sys.executable, "-m", "swarmlink", "ground", "report", str(record), "--out", str(out_dir),
+         "--no-plots", *args],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
-    report = json.loads((report_dir / "report.json").read_text())
+    return json.loads((out_dir / "report.json").read_text())
+
+
+def test_ground_report_of_the_run_matches_its_metrics(three_drones, tmp_path):
+    scenario, result, _, _ = three_drones
+    out = result.out_dir
+    shape = ["--arena-m", f"{scenario.arena_m:g}", "--diameter-m", f"{scenario.diameter_m:g}"]
+    held = _ground_report(out / "ground.mcap", tmp_path / "held", *shape)
+    fresh = _ground_report(
+        out / "ground.mcap", tmp_path / "fresh", *shape, "--rate-hz", "50", "--max-age-s", "0.1"
+    )
     metrics = json.loads((out / "metrics.json").read_text())
     metric_keys = {"flight_time_s", "collided", "collisions", "coverage", "range_rmse_m",
                    "bearing_rmse_rad", "convergence_time_s", "pairs"}  # fmt: skip
-    assert metric_keys <= set(metrics) and metric_keys <= set(report)
-    assert set(report["pairs"][0]) == set(metrics["pairs"][0])
+    assert metric_keys <= set(metrics) and metric_keys <= set(held)
+    assert set(held["pairs"][0]) == set(metrics["pairs"][0])
     pairs = lambda m: {(q["rx_node"], q["tx_node"]) for q in m["pairs"]}  # noqa: E731
-    assert pairs(report) == {(int(a), int(b)) for a, b in pairs(metrics)}
-    assert all(q["samples"] > 100 for q in report["pairs"]), report["pairs"]
-    assert report["collided"] == metrics["collided"]
-    assert report["flight_time_s"] >= metrics["recorded_s"] - 1.0  # it heard the whole flight
-    assert report["range_rmse_m"] == pytest.approx(metrics["range_rmse_m"], abs=GROUND_RANGE_TOL_M)
-    assert report["bearing_rmse_rad"] == pytest.approx(
-        metrics["bearing_rmse_rad"], abs=GROUND_BEARING_TOL_RAD
-    )
+    assert pairs(held) == {(int(a), int(b)) for a, b in pairs(metrics)}
+    assert all(q["samples"] > 100 for q in held["pairs"]), held["pairs"]
+    assert held["collided"] == metrics["collided"]
+    assert held["flight_time_s"] >= metrics["recorded_s"] - 1.0  # it heard the whole flight
+    for report, range_tol, bearing_tol in (
+        (held, GROUND_HELD_RANGE_TOL_M, GROUND_HELD_BEARING_TOL_RAD),
+        (fresh, GROUND_FRESH_RANGE_TOL_M, GROUND_FRESH_BEARING_TOL_RAD),
+    ):
+        assert report["range_rmse_m"] == pytest.approx(metrics["range_rmse_m"], abs=range_tol)
+        assert report["bearing_rmse_rad"] == pytest.approx(
+            metrics["bearing_rmse_rad"], abs=bearing_tol
+        )
 
 
 def test_foxglove_showed_the_run(three_drones):
