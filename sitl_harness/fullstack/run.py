@@ -227,11 +227,11 @@ class SwarmRun:
                 recorder.attach(router, self.sc.swarm)
                 self.files["truth"] = recorder.path
                 launcher = self._launcher(endpoint)
+                fox = self._open_foxglove()  # a port in use fails the run before anything starts
                 self._start_air(sup, endpoint)
                 self._start_autopilots(sup, launcher, recorder)
                 ground_rec = GroundRecorder(self.out_dir / "ground.mcap")
                 self.files["ground"] = ground_rec.path
-                fox = self._open_foxglove()
                 self._start_ground(launcher, ground_rec, fox)
                 self._start_daemons(sup, launcher, endpoint)
                 t0 = self._wait_airborne(sup, recorder, launcher.takeoff_timeout_s, t_start)
@@ -349,8 +349,8 @@ class SwarmRun:
         except (ValueError, GroundError, OSError, RuntimeError) as exc:
             msg = f"--foxglove {self.foxglove!r}: cannot serve the live view: {exc}"
             raise SimError(msg) from None
-        self.live.banner = f"Foxglove: {fox.url} (open it in Foxglove: {fox.app_url()})"
-        self.live.message(self.live.banner)
+        self.live.message(f"Foxglove: {fox.url} (open it in Foxglove: {fox.app_url()})")
+        self.live.banner = f"Foxglove: {fox.url}"  # short: a wrapped line would break the redraw
         return fox
 
     def _start_ground(self, launcher: Launcher, recorder: GroundRecorder, fox: Any) -> None:
