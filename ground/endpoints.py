@@ -151,8 +151,11 @@ class EndpointLink:
         on_state: OnState | None = None,
         *,
         heartbeat_s: float = 1.0,
+        signing_key: bytes | None = None,
     ) -> None:
         self.endpoint = endpoint
+        #: MAVLink 2 signing key (32 bytes): sign what is sent, check what is heard (None: off)
+        self.signing_key = signing_key
         self.on_message = on_message
         self.on_state = on_state
         self.heartbeat_s = heartbeat_s
@@ -212,6 +215,8 @@ class EndpointLink:
             # 20 drones send ~2,500 datagrams/s: the default buffer overflows in a short stall
             # of this process, and what overflows is lost (answers to our commands among them)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+        if self.signing_key is not None:  # a vehicle that enforces signing refuses the unsigned
+            conn.setup_signing(self.signing_key, sign_outgoing=True)
         return conn
 
     def _run(self) -> None:

@@ -5,15 +5,17 @@ processes that simulate its autopilot (and, for real SITLs, a truth bridge publi
 on zenoh for the air node), plus the MAVLink connection string its daemon uses:
 
 - `builtin`: `swarmlink vehicle` (sitl_harness/vehicle.py), one process per drone, MAVLink on a
-  free loopback port, truth published by the vehicle itself.
+  free loopback port, a second (GCS) port for the run's ground station (`gcs_ports`; it routes
+  between the two as ArduPilot does), truth published by the vehicle itself.
 - `ardupilot`: stock ArduPilot Copter SITL (`arducopter`), instance `-I i`, MAVLink on TCP
   5760 + 10 i (SERIAL0, its first port: it boots once a client connects there), truth read by a
-  bridge from its spare port 5762 + 10 i (SERIAL1), each instance in its own working directory
+  bridge from its spare port 5762 + 10 i (SERIAL1), the ground station on 5763 + 10 i (SERIAL2),
+  each instance in its own working directory
   (eeprom.bin), `--sysid` = swarm id, homes at the arena corners converted to lat/lon around one
   shared origin. See FACTS.md for its start-up timing (about 42 s before GUIDED arming).
 - `px4`: PX4 SITL with its SIH model (`px4 -i i`), MAVLink onboard link UDP 14540 + i for the
-  daemon; truth through a bridge on its GCS link (the bridge sends to UDP 18570 + i first).
-  Untested here: no PX4 build was available.
+  daemon; truth through a bridge on its GCS link (the bridge sends to UDP 18570 + i first), so
+  no ground link. Untested here: no PX4 build was available.
 
 Start positions: `start_positions` spreads the drones over the corners (then evenly around the
 perimeter) of the square arena whose south-west corner is the origin (like
@@ -130,6 +132,14 @@ class Launcher:
     def daemon_connection(self, slot: DroneSlot) -> str:
         raise NotImplementedError
 
+    def ground_connection(self, slot: DroneSlot) -> str | None:
+        """The autopilot's spare MAVLink port the run's ground station connects to (None: none).
+
+        The vehicle routes between that port and its daemon's, so the companion's heartbeat,
+        texts and estimates reach the ground as they would through a real autopilot.
+        """
+        return None
+
     def arena_origin(self, slot: DroneSlot) -> dict[str, float]:
         """Where the autopilot's local-frame origin lies in the arena frame (daemon `arena`).
 
@@ -155,9 +165,11 @@ class BuiltinLauncher(Launcher):
         vehicle_seeds: Sequence[int] = (),
         extra_args: Sequence[str] = (),
         signing_key: Callable[[DroneSlot], Path | None] | None = None,
+        gcs_ports: Sequence[int] = (),
     ):
         super().__init__(ctx)
         self.ports = list(mavlink_ports)
+        self.gcs_ports = list(gcs_ports)  #: each vehicle's second (GCS) port; () for none
         self.flavour = flavour
         self.seeds = list(vehicle_seeds)
         self.extra_args = list(extra_args)
@@ -170,6 +182,9 @@ class BuiltinLauncher(Launcher):
     def daemon_connection(self, slot: DroneSlot) -> str:
         return f"tcp:127.0.0.1:{self.ports[slot.index]}"
 
+    def ground_connection(self, slot: DroneSlot) -> str | None:
+        return f"tcp:127.0.0.1:{self.gcs_ports[slot.index]}" if self.gcs_ports else None
+
     def arena_origin(self, slot: DroneSlot) -> dict[str, float]:
         return {"origin_north_m": 0.0, "origin_east_m": 0.0}
 
@@ -178,6 +193,7 @@ class BuiltinLauncher(Launcher):
             "vehicle",
             "--flavour", self.flavour,
             "--mavlink", self.vehicle_endpoint(slot),
+            *(["--gcs", f"tcpin:127.0.0.1:{self.gcs_ports[slot.index]}"] if self.gcs_ports else []),
             "--id", str(slot.node_id),
             "--home", f"{slot.home_ne_m[0]:.3f},{slot.home_ne_m[1]:.3f}",
             "--yaw", f"{math.degrees(slot.yaw_rad):.1f}",
@@ -233,6 +249,11 @@ class ArduPilotLauncher(Launcher):
 
     def daemon_connection(self, slot: DroneSlot) -> str:
         return f"tcp:127.0.0.1:{self.mavlink_port(slot)}"
+
+    def ground_connection(self, slot: DroneSlot) -> str | None:
+        """SERIAL2 (5763 + 10 i, MAVLink 2 by default): SERIAL1 (5762 + 10 i) feeds the truth
+        bridge; ArduPilot routes the companion's messages from SERIAL0 to both."""
+        return f"tcp:127.0.0.1:{self.mavlink_port(slot) + 3}"
 
     def autopilot_children(self, slot: DroneSlot) -> list[ChildSpec]:
         lat, lon = ne_to_lat_lon(*slot.home_ne_m, origin=self.origin)
