@@ -117,16 +117,20 @@ class GcsComponent:
         self._tokens -= n_bytes
         self.bytes_sent += n_bytes
 
-    def status_text(self, now_s: float, severity: int, text: str) -> bool:
-        """Send a STATUSTEXT unless the rate limit says no (then it is counted); True if sent."""
+    def status_text(self, now_s: float, severity: int, text: str, reply: bool = False) -> bool:
+        """Send a STATUSTEXT unless the rate limit says no (then it is counted); True if sent.
+
+        A `reply` answers a ground station's own request (a refused or unknown parameter): it is
+        never dropped by the limit, since the GCS asked for it and its rate is the GCS's.
+        """
         self._text_tokens = min(
             TEXT_BURST, self._text_tokens + (now_s - self._text_t) / TEXT_PERIOD_S
         )
         self._text_t = now_s
-        if self._text_tokens < 1.0:
+        if self._text_tokens < 1.0 and not reply:
             self.texts_dropped += 1
             return False
-        self._text_tokens -= 1.0
+        self._text_tokens = max(0.0, self._text_tokens - 1.0)
         if self.texts_dropped:
             text = f"{text} (+{self.texts_dropped} not shown)"
             self.texts_dropped = 0
@@ -195,7 +199,9 @@ class GcsComponent:
             if name in names:
                 self._param_value(name)
             else:
-                self.status_text(now_s, mavlink2.MAV_SEVERITY_WARNING, f"no parameter {name}")
+                self.status_text(
+                    now_s, mavlink2.MAV_SEVERITY_WARNING, f"no parameter {name}", reply=True
+                )
         elif kind == "PARAM_SET":
             self._param_set(msg, now_s)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
@@ -207,10 +213,14 @@ class GcsComponent:
         try:
             self.params.set(name, float(msg.param_value), source)
         except KeyError:
-            self.status_text(now_s, mavlink2.MAV_SEVERITY_WARNING, f"no parameter {name}")
+            self.status_text(
+                now_s, mavlink2.MAV_SEVERITY_WARNING, f"no parameter {name}", reply=True
+            )
             return
         except ValueError as exc:
-            self.status_text(now_s, mavlink2.MAV_SEVERITY_WARNING, f"{name} refused: {exc}")
+            self.status_text(
+                now_s, mavlink2.MAV_SEVERITY_WARNING, f"{name} refused: {exc}", reply=True
+            )
         self._param_value(name)  # the value in force: the new one, or the old if refused
 
     def _param_value(self, name: str) -> None:

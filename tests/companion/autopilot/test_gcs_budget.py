@@ -75,3 +75,12 @@ def test_status_texts_are_rate_limited_and_the_dropped_ones_said() -> None:
     assert sent == [True] * 5 + [False] * 3 and gcs.texts_dropped == 3
     assert gcs.status_text(2.0, 6, "later")  # one more per 2 s
     assert gcs.texts_dropped == 0 and not math.isnan(gcs.bytes_sent)
+
+
+def test_a_reply_to_the_ground_station_is_never_dropped_by_the_text_limit() -> None:
+    """A refused or unknown parameter is answered even right after a burst of status texts."""
+    gcs = GcsComponent(CountingLink(), NoParams(), {})
+    assert [gcs.status_text(0.0, 6, f"text {i}") for i in range(5)] == [True] * 5
+    assert not gcs.status_text(0.1, 6, "news")  # the burst is spent: news waits
+    assert gcs.status_text(0.2, 4, "no parameter SWL_NOPE", reply=True)
+    assert not gcs.status_text(0.3, 6, "more news")  # the reply did not refill the budget
