@@ -19,7 +19,7 @@ everything that can fail at start checked, the optional take-off; then the loops
 - flush: the flight log reaches the disk at least every `log.flush_interval_s`;
 - operator (pymavlink backend): the GCS side of component 191 (`companion.operator`): heartbeat
   status, status texts from events, estimates, SWL_* parameters applied live, pause / resume /
-  hand back / land commands (handled at the end of this class).
+  hand back / land commands (their handlers: `companion.ground_control`).
 
 SIGINT/SIGTERM stop the loops, then the configured shutdown action (land / hold / handback)
 runs while the autopilot link is still open. A radio failure restarts the driver with back-off;
@@ -36,7 +36,7 @@ import logging
 import math
 import signal
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
@@ -45,30 +45,21 @@ import numpy as np
 from companion import protocol
 from companion.admission import FrameAdmission
 from companion.autopilot import Autopilot, AutopilotState, open_autopilot
-from companion.autopilot.codec import mavlink2
 from companion.autopilot.errors import (
     AutopilotError,
     AutopilotTimeout,
     CommandRejected,
     LinkLostError,
 )
-from companion.config import CompanionConfig, write_config
+from companion.config import CompanionConfig
 from companion.core.brain import BrainDiagnostics, NeighbourDiagnostics
 from companion.core.frames import body_to_ne
 from companion.core.sanity import own_state_problem
 from companion.core.types import NeighbourMessage, Reception, VelocityCommand
 from companion.errors import CompanionError, DaemonError, DaemonStartError, VehicleNotFoundError
 from companion.flightlog import FlightLog, FlightLogError, RejectRecorder
+from companion.ground_control import GroundControl
 from companion.keys import swarm_codec
-from companion.operator import (
-    MAV_CMD_HANDBACK,
-    MAV_CMD_LAND,
-    MAV_CMD_PAUSE,
-    MAV_CMD_RESUME,
-    DaemonParams,
-    OperatorLink,
-    Param,
-)
 from companion.radio_link import RadioLink
 from companion.stats import DaemonStats
 from companion.warmup import warm_up
@@ -135,13 +126,17 @@ class Daemon:
         self._last_logged_own_t_s = -math.inf
         self._withheld: str = "starting"  # why setpoints are withheld now ("" = commanding)
         self._commanded = False  # a setpoint went out at least once
-        self.paused = False  #: the ground station paused commanding (MAV_CMD_USER_1)
-        self.operator: OperatorLink | None = None  #: the GCS side (pymavlink backend)
-        self.config_path = config_path  #: where `save_params` writes parameter changes
-        self.save_params = save_params
+        #: the ground station's side: params, pause/resume/handback/land (`save_params`: a
+        #: parameter set from the ground is written back to `config_path`)
+        self.ground = self._ground_control(config_path, save_params)
         self._held_yaw_rad: float | None = None
         self._pending: list[Reception] = []
         self._last_step_s = -math.inf
+
+    @property
+    def paused(self) -> bool:
+        """The ground station paused commanding (MAV_CMD_USER_1; resumed by USER_2)."""
+        return self.ground.paused
 
     @property
     def radio(self) -> RadioDriver | None:
@@ -181,8 +176,8 @@ class Daemon:
             stack.push_async_callback(self.radio_link.close)
             await self._open_radio()
             self.brain = self._start_brain()
-            self._start_operator()
-            stack.push_async_callback(self._close_operator)
+            self.ground.start(self.autopilot)
+            stack.push_async_callback(self.ground.close)
             # from here on, however the run ends (a failed take-off too), the vehicle is left
             # with the configured shutdown action
             stack.push_async_callback(self._shutdown_action)
@@ -414,15 +409,21 @@ class Daemon:
             return None
         return state
 
-    async def _transmit_loop(self) -> None:
-        period = 1.0 / self.cfg.rates.radio_hz
+    async def _ticks(self, period_s: float) -> AsyncIterator[float]:
+        """The daemon's clock every `period_s`, on a fixed schedule (no drift from the work
+        done between ticks); after falling behind (a suspended process) it restarts from now
+        instead of bursting the ticks it missed."""
         next_t = self.clock()
         while True:
-            next_t += period
+            next_t += period_s
             await asyncio.sleep(max(0.0, next_t - self.clock()))
-            if next_t < self.clock() - period:  # fell behind (suspended): do not burst
+            if next_t < self.clock() - period_s:
                 next_t = self.clock()
-            state = self._fresh_state(self.clock())
+            yield self.clock()
+
+    async def _transmit_loop(self) -> None:
+        async for now in self._ticks(1.0 / self.cfg.rates.radio_hz):
+            state = self._fresh_state(now)
             if state is None or not self.radio_link.ok.is_set():
                 continue
             own = state.own
@@ -479,13 +480,7 @@ class Daemon:
 
     async def _control_loop(self) -> None:
         period = 1.0 / self.cfg.rates.control_hz
-        next_t = self.clock()
-        while True:
-            next_t += period
-            await asyncio.sleep(max(0.0, next_t - self.clock()))
-            if next_t < self.clock() - period:
-                next_t = self.clock()
-            now = self.clock()
+        async for now in self._ticks(period):
             if now - self._last_step_s < 0.5 * period:
                 continue  # a reception just stepped the Brain and streamed a setpoint
             await self._step(now, [], trigger="timer")
@@ -551,7 +546,7 @@ class Daemon:
         guided (the pilot's mode always wins: the link's latest heartbeat counts, not only the
         state sample), disarmed, or not airborne yet (a pilot's take-off must finish first)."""
         live = self.autopilot.latest if self.autopilot is not None else None
-        if self.paused:
+        if self.ground.paused:
             return "paused"
         if not state.armed:
             return "disarmed"
@@ -614,8 +609,7 @@ class Daemon:
             self._event("neighbour_lost", f"neighbour {sid} silent: forgotten", sender_id=sid)
         for sid in diag.created:
             self._event("neighbour_new", f"neighbour {sid} heard", sender_id=sid)
-        if self.operator is not None:
-            self.operator.set_neighbours(diag.neighbours)
+        self.ground.set_neighbours(diag.neighbours)
         if diag.n_reset:
             self._event("filter_reset", f"{diag.n_reset} filter(s) reset by the health check")
         if not heard:
@@ -626,94 +620,31 @@ class Daemon:
             if n.sender_id in heard:
                 flog.write("/estimate", t_s, _estimate_record(n))
 
-    # -- the ground station (companion.operator) ------------------------------------------
+    # -- the ground station (companion.ground_control) -------------------------------------
 
-    def _start_operator(self) -> None:
-        ap = self.autopilot
-        if not OperatorLink.supported(ap):
-            log.info("no GCS side on the %s backend", self.cfg.autopilot.backend)
-            return
-        params = DaemonParams(lambda: self.cfg, self._apply_param, self._param_refused)
-        commands = {
-            MAV_CMD_PAUSE: self._cmd_pause,
-            MAV_CMD_RESUME: self._cmd_resume,
-            MAV_CMD_HANDBACK: self._cmd_handback,
-            MAV_CMD_LAND: self._cmd_land,
-        }
-        self.operator = OperatorLink(
-            ap, params, commands, clock=self.clock, status=self._gcs_status,
+    def _ground_control(self, config_path: str | Path | None, save: bool) -> GroundControl:
+        """The daemon's side of its ground station (params, pause/resume/handback/land)."""
+        return GroundControl(
+            get_cfg=lambda: self.cfg,
+            reconfigure=self._reconfigure,
+            # blind (no fresh own state) or deaf (radio down): the heartbeat says CRITICAL
+            healthy=lambda: (self._fresh_state(self.clock()) is not None
+                             and self.radio_link.ok.is_set()),
+            commanding=lambda: self._commanded and not self._withheld,
             rejected=lambda: sum(self.stats.rejected.values()),
+            event=self._event, clock=self.clock, config_path=config_path, save_params=save,
         )  # fmt: skip
-        self.operator.start()
 
-    async def _close_operator(self) -> None:
-        if self.operator is not None:
-            await self.operator.close()
-            self.operator = None
-
-    def _gcs_status(self) -> int:
-        """HEARTBEAT system_status: CRITICAL when blind or deaf, ACTIVE while commanding."""
-        if self._fresh_state(self.clock()) is None or not self.radio_link.ok.is_set():
-            return mavlink2.MAV_STATE_CRITICAL
-        if self._commanded and not self._withheld:
-            return mavlink2.MAV_STATE_ACTIVE
-        return mavlink2.MAV_STATE_STANDBY
-
-    def _apply_param(
-        self, new_cfg: CompanionConfig, param: Param, old: Any, new: Any, source: str
-    ) -> None:
-        """A parameter set from the ground, already validated: in force from the next step."""
+    def _reconfigure(self, new_cfg: CompanionConfig, field: str) -> None:
+        """A validated configuration from the ground (`field` changed): in force from the next
+        step; a new filter bank when its shape changes (neighbours are then re-learned)."""
         self.cfg = new_cfg
-        if param.field == "hypotheses":  # the filter bank changes shape: neighbours re-learned
+        if field == "hypotheses":
             self.brain = self._brain_factory(new_cfg)
         elif hasattr(self.brain, "params"):
             self.brain.params = new_cfg.brain_params()
-        if param.field == "max_speed_mps" and self.autopilot is not None:
+        if field == "max_speed_mps" and self.autopilot is not None:
             self.autopilot.max_speed_mps = new_cfg.safety.max_speed_mps + 1e-6
-        self._event("param_set", f"{param.name} {old} -> {new}", name=param.name,
-                    old=old, new=new, source=source)  # fmt: skip
-        if self.save_params and self.config_path is not None:
-            try:
-                write_config(new_cfg, Path(self.config_path))
-            except OSError as exc:
-                self._event("param_save_failed", f"{self.config_path}: {exc}")
-
-    def _param_refused(self, param: Param, value: float, why: str, source: str) -> None:
-        self._event("param_refused", f"{param.name} = {value:g}: {why}", name=param.name,
-                    value=value, source=source)  # fmt: skip
-
-    def _set_paused(self, paused: bool, why: str) -> None:
-        if self.paused != paused:
-            self.paused = paused
-            self._event("paused" if paused else "unpaused", why)
-
-    def _cmd_pause(self, params: Sequence[float]) -> int:
-        self._set_paused(True, "paused by the ground station")
-        return mavlink2.MAV_RESULT_ACCEPTED
-
-    def _cmd_resume(self, params: Sequence[float]) -> int:
-        self._set_paused(False, "resumed by the ground station")
-        return mavlink2.MAV_RESULT_ACCEPTED
-
-    async def _cmd_handback(self, params: Sequence[float]) -> int:
-        self._set_paused(True, "handed back by the ground station")
-        return await self._ground_action("handback", lambda ap: ap.hold())
-
-    async def _cmd_land(self, params: Sequence[float]) -> int:
-        self._set_paused(True, "landing for the ground station")
-        return await self._ground_action("land", lambda ap: ap.land())
-
-    async def _ground_action(self, name: str, action: Callable[[Autopilot], Any]) -> int:
-        ap = self.autopilot
-        if ap is None:
-            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
-        try:
-            await action(ap)
-        except AutopilotError as exc:
-            self._event("ground_command_failed", f"{name}: {exc}")
-            return mavlink2.MAV_RESULT_FAILED
-        self._event("ground_command", name, mode=ap.mode if hasattr(ap, "mode") else "")
-        return mavlink2.MAV_RESULT_ACCEPTED
 
     # -- helpers ----------------------------------------------------------------------------
 
@@ -722,8 +653,7 @@ class Daemon:
                 else logging.INFO, "%s: %s", kind, message)  # fmt: skip
         if self.flightlog is not None:
             self.flightlog.event(self.clock(), kind, message, **detail)
-        if self.operator is not None:
-            self.operator.on_event(kind, message)
+        self.ground.on_event(kind, message)
 
     def _summary(self) -> dict[str, Any]:
         c = self.cfg

@@ -202,14 +202,7 @@ class MavlinkAutopilot(Autopilot):
             # PX4 only enters OFFBOARD while setpoints are already streaming (> 2 Hz)
             self._hold_here()
             await asyncio.sleep(3.0 / self.setpoint_rate_hz)
-            await self._command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 6, 0, name="DO_SET_MODE OFFBOARD")
-        else:
-            await self._command(
-                mavlink2.MAV_CMD_DO_SET_MODE,
-                mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                modes.custom_mode_of(flavour, target),
-                name=f"DO_SET_MODE {target}",
-            )
+        await self._set_mode(flavour, target)
         await self._wait_for(lambda: self.mode == target, 3.0, f"mode {target}")
 
     async def arm(self) -> None:
@@ -249,12 +242,7 @@ class MavlinkAutopilot(Autopilot):
             nan = math.nan
             await self._command(mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan, name="LAND")
         else:
-            await self._command(
-                mavlink2.MAV_CMD_DO_SET_MODE,
-                mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                modes.custom_mode_of(flavour, "LAND"),
-                name="DO_SET_MODE LAND",
-            )
+            await self._set_mode(flavour, "LAND")
 
     async def hold(self) -> None:
         flavour = self._need_flavour()
@@ -262,19 +250,7 @@ class MavlinkAutopilot(Autopilot):
         yaw = self._latest.own.yaw_rad if self._latest is not None else 0.0
         self._setpoint, self._setpoint_hold = (0.0, 0.0, yaw), True  # brake while switching
         try:
-            if flavour == "px4":
-                main, sub = modes.PX4_MODES[target]
-                await self._command(
-                    mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                    main, sub, name=f"DO_SET_MODE {target}",
-                )  # fmt: skip
-            else:
-                await self._command(
-                    mavlink2.MAV_CMD_DO_SET_MODE,
-                    mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                    modes.custom_mode_of(flavour, target),
-                    name=f"DO_SET_MODE {target}",
-                )
+            await self._set_mode(flavour, target)
             await self._wait_for(lambda: self.mode == target, 3.0, f"mode {target}")
         finally:
             self._setpoint = None  # the stream stops: the vehicle is the pilot's again
@@ -469,6 +445,18 @@ class MavlinkAutopilot(Autopilot):
             yaw = self._latest.own.yaw_rad if self._latest is not None else 0.0
             self._setpoint = (0.0, 0.0, yaw)
             self._setpoint_hold = True
+
+    async def _set_mode(self, flavour: modes.Flavour, target: str) -> None:
+        """MAV_CMD_DO_SET_MODE to a custom mode by name: ArduPilot takes its mode number
+        (param2), PX4 its main and sub mode (param2, param3)."""
+        if flavour == "px4":
+            numbers: tuple[int, ...] = modes.PX4_MODES[target]
+        else:
+            numbers = (modes.custom_mode_of(flavour, target),)
+        await self._command(
+            mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *numbers,
+            name=f"DO_SET_MODE {target}",
+        )  # fmt: skip
 
     async def _command(self, command: int, *params: float, name: str) -> None:
         if not self._link_ok or self.target_system is None:
