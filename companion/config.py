@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from pydantic import (
     BaseModel,
@@ -57,6 +57,26 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
 
+_T = TypeVar("_T")
+
+
+def _in_file_dir(path: Path, info: ValidationInfo) -> Path:
+    """A relative path taken relative to the directory of the file being loaded (the
+    `base_dir` of the validation context), an absolute one as it is."""
+    base = (info.context or {}).get("base_dir")
+    return path if path.is_absolute() or base is None else Path(base) / path
+
+
+def _accepted(value: _T, check: Callable[[_T], object], error: type[Exception]) -> _T:
+    """`value` if `check` accepts it; the `error` it raises becomes the ValueError pydantic
+    reports against the field (its message only: the user acts on what, not on a traceback)."""
+    try:
+        check(value)
+    except error as exc:
+        raise ValueError(str(exc)) from None
+    return value
+
+
 class AutopilotConfig(_Section):
     """How to reach the flight controller."""
 
@@ -91,14 +111,7 @@ class AutopilotConfig(_Section):
         from companion.autopilot.errors import SigningKeyError
         from companion.autopilot.signing import load_signing_key
 
-        base = (info.context or {}).get("base_dir")
-        if not value.is_absolute() and base is not None:
-            value = Path(base) / value
-        try:
-            load_signing_key(value)
-        except SigningKeyError as exc:
-            raise ValueError(str(exc)) from None
-        return value
+        return _accepted(_in_file_dir(value, info), load_signing_key, SigningKeyError)
 
     @model_validator(mode="after")
     def _signing_needs_pymavlink(self) -> AutopilotConfig:
@@ -120,11 +133,7 @@ class AutopilotConfig(_Section):
         from companion.autopilot.connection import parse_endpoint
         from companion.autopilot.errors import EndpointError
 
-        try:
-            parse_endpoint(value)
-        except EndpointError as exc:
-            raise ValueError(str(exc)) from None
-        return value
+        return _accepted(value, parse_endpoint, EndpointError)
 
 
 class RadioConfig(_Section):
@@ -142,11 +151,7 @@ class RadioConfig(_Section):
         from radio_drivers.errors import RadioSpecError
         from radio_drivers.registry import parse_spec  # imports no driver
 
-        try:
-            parse_spec(value)
-        except RadioSpecError as exc:
-            raise ValueError(str(exc)) from None
-        return value
+        return _accepted(value, parse_spec, RadioSpecError)
 
 
 class RatesConfig(_Section):
@@ -371,8 +376,7 @@ class LogConfig(_Section):
     @field_validator("path")
     @classmethod
     def _relative_to_file(cls, value: Path, info: ValidationInfo) -> Path:
-        base = (info.context or {}).get("base_dir")
-        return value if value.is_absolute() or base is None else Path(base) / value
+        return _in_file_dir(value, info)
 
 
 class CompanionConfig(_Section):
@@ -406,9 +410,7 @@ class CompanionConfig(_Section):
     def _key_file_safe(cls, value: Path | None, info: ValidationInfo) -> Path | None:
         if value is None:
             return None
-        base = (info.context or {}).get("base_dir")
-        if not value.is_absolute() and base is not None:
-            value = Path(base) / value
+        value = _in_file_dir(value, info)
         load_swarm_keys(value)  # mode and contents; KeyFileError is a ValueError: pydantic's
         return value
 

@@ -26,10 +26,11 @@ import abc
 import asyncio
 import logging
 import math
+import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
 from types import TracebackType
-from typing import Literal
+from typing import Literal, TypedDict
 
 import numpy as np
 
@@ -172,6 +173,18 @@ class StateFanout:
             self._queues.discard(q)
 
 
+class LinkOptions(TypedDict, total=False):
+    """The options every backend takes, with their defaults in `Autopilot.__init__`."""
+
+    link_timeout_s: float  #: silence that counts as link loss
+    state_rate_hz: float  #: the rate asked for the state streams
+    setpoint_rate_hz: float  #: the rate setpoints are re-sent at (above 2 Hz, for PX4)
+    setpoint_hold_s: float  #: a setpoint not refreshed this long becomes a stop
+    max_speed_mps: float  #: faster setpoints are refused (SetpointError)
+    origin_ne_m: tuple[float, float]  #: the local frame's origin in the arena frame
+    clock: Callable[[], float]  #: monotonic seconds
+
+
 class Autopilot(abc.ABC):
     """An autopilot link: an async context manager with a state stream and a few commands.
 
@@ -182,15 +195,16 @@ class Autopilot(abc.ABC):
         self,
         spec: str,
         *,
-        link_timeout_s: float,
-        state_rate_hz: float,
-        setpoint_rate_hz: float,
-        setpoint_hold_s: float,
-        max_speed_mps: float,
-        origin_ne_m: tuple[float, float],
-        clock: Callable[[], float],
+        link_timeout_s: float = 0.5,
+        state_rate_hz: float = 20.0,
+        setpoint_rate_hz: float = 10.0,
+        setpoint_hold_s: float = 0.5,
+        max_speed_mps: float = 10.0,
+        origin_ne_m: tuple[float, float] = (0.0, 0.0),
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        """Check and keep the options every backend takes (one place for all constructors)."""
+        """Check and keep the options every backend takes (one place for all constructors:
+        a backend takes its own options and passes these on as `**LinkOptions`)."""
         if not (link_timeout_s > 0 and state_rate_hz > 0 and setpoint_rate_hz > 2.0):
             raise AutopilotError(
                 "link_timeout_s and state_rate_hz must be positive, setpoint_rate_hz above 2 Hz "

@@ -21,12 +21,11 @@ import asyncio
 import contextlib
 import logging
 import math
-import time
 from collections.abc import Callable, Hashable
-from typing import Any
+from typing import Any, Unpack
 
 from companion.autopilot import modes
-from companion.autopilot.base import Autopilot
+from companion.autopilot.base import Autopilot, LinkOptions
 from companion.autopilot.codec import MavlinkCodec, mavlink2
 from companion.autopilot.errors import (
     AutopilotError,
@@ -83,24 +82,14 @@ class MavlinkAutopilot(Autopilot):
         self,
         spec: str,
         *,
-        link_timeout_s: float = 0.5,
-        state_rate_hz: float = 20.0,
-        setpoint_rate_hz: float = 10.0,
-        setpoint_hold_s: float = 0.5,
-        max_speed_mps: float = 10.0,
         source_system: int | None = None,
         target_system: int | None = None,
-        origin_ne_m: tuple[float, float] = (0.0, 0.0),
         command_timeout_s: float = 1.0,
         command_retries: int = 3,
         signing: MavlinkSigning | None = None,
-        clock: Callable[[], float] = time.monotonic,
+        **link: Unpack[LinkOptions],
     ):
-        super().__init__(
-            spec, link_timeout_s=link_timeout_s, state_rate_hz=state_rate_hz,
-            setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
-            max_speed_mps=max_speed_mps, origin_ne_m=origin_ne_m, clock=clock,
-        )  # fmt: skip
+        super().__init__(spec, **link)
         self.command_timeout_s = command_timeout_s
         self.command_retries = command_retries
         self._adopt_system = source_system is None

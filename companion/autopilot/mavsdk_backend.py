@@ -14,11 +14,10 @@ import asyncio
 import contextlib
 import logging
 import math
-import time
 from collections.abc import AsyncIterator, Callable
-from typing import Any
+from typing import Any, Unpack
 
-from companion.autopilot.base import Autopilot
+from companion.autopilot.base import Autopilot, LinkOptions
 from companion.autopilot.errors import AutopilotError, CommandRejected, LinkLostError
 
 try:
@@ -59,25 +58,11 @@ _LANDED = {
 class MavsdkAutopilot(Autopilot):
     """Autopilot over MAVSDK 4 (PX4 OFFBOARD); same behaviour as MavlinkAutopilot."""
 
-    def __init__(
-        self,
-        spec: str,
-        *,
-        link_timeout_s: float = 0.5,
-        state_rate_hz: float = 20.0,
-        setpoint_rate_hz: float = 20.0,
-        setpoint_hold_s: float = 0.5,
-        max_speed_mps: float = 10.0,
-        origin_ne_m: tuple[float, float] = (0.0, 0.0),
-        clock: Callable[[], float] = time.monotonic,
-    ):
+    def __init__(self, spec: str, **link: Unpack[LinkOptions]):
         # MAVSDK's Offboard plugin streams the setpoint at its own fixed 20 Hz: the rate is
         # accepted (and checked) so both backends take the same options, but MAVSDK sets it.
-        super().__init__(
-            spec, link_timeout_s=link_timeout_s, state_rate_hz=state_rate_hz,
-            setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
-            max_speed_mps=max_speed_mps, origin_ne_m=origin_ne_m, clock=clock,
-        )  # fmt: skip
+        link.setdefault("setpoint_rate_hz", 20.0)
+        super().__init__(spec, **link)
         self._mavsdk: Any = None
         self._system: Any = None
         self._telemetry: Any = None
