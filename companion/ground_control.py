@@ -84,18 +84,24 @@ class GroundControl:
         if not OperatorLink.supported(autopilot):
             log.info("no GCS side on the %s backend", self._get_cfg().autopilot.backend)
             return
-        params = DaemonParams(self._get_cfg, self._apply_param, self._param_refused)
-        commands: dict[int, Callable[[Sequence[float]], Any]] = {
+        self.operator = OperatorLink(
+            autopilot, self.params(), self.commands(), clock=self._clock, status=self.status,
+            rejected=self._rejected,
+        )  # fmt: skip
+        self.operator.start()
+
+    def params(self) -> DaemonParams:
+        """The SWL_* parameters a GCS may list, read and set (`companion.operator.PARAMS`)."""
+        return DaemonParams(self._get_cfg, self._apply_param, self._param_refused)
+
+    def commands(self) -> dict[int, Callable[[Sequence[float]], Any]]:
+        """COMMAND_LONG id -> its handler (a MAV_RESULT, or an awaitable of one)."""
+        return {
             MAV_CMD_PAUSE: self._cmd_pause,
             MAV_CMD_RESUME: self._cmd_resume,
             MAV_CMD_HANDBACK: self._cmd_handback,
             MAV_CMD_LAND: self._cmd_land,
         }
-        self.operator = OperatorLink(
-            autopilot, params, commands, clock=self._clock, status=self.status,
-            rejected=self._rejected,
-        )  # fmt: skip
-        self.operator.start()
 
     async def close(self) -> None:
         if self.operator is not None:
