@@ -168,7 +168,7 @@ class Daemon:
                 self.codec, self.cfg.node_id, self.sanity_limits, stats=self.stats,
                 flightlog=self.flightlog, rejects=self.rejects,
             )  # fmt: skip
-            self.autopilot = await self._start_autopilot(stack)
+            self.autopilot = autopilot = await self._start_autopilot(stack)
             tasks: list[asyncio.Task[None]] = []
             stack.push_async_callback(self._cancel, tasks)
             tasks.append(asyncio.create_task(self._state_loop(), name="state"))
@@ -176,7 +176,7 @@ class Daemon:
             stack.push_async_callback(self.radio_link.close)
             await self._open_radio()
             self.brain = self._start_brain()
-            self.ground.start(self.autopilot)
+            self.ground.start(autopilot)
             stack.push_async_callback(self.ground.close)
             # from here on, however the run ends (a failed take-off too), the vehicle is left
             # with the configured shutdown action
