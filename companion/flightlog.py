@@ -9,7 +9,9 @@ wall-clock nanoseconds derived from it with one offset taken when the log opens.
 
 A flood of bad frames must not fill the disk: `RejectRecorder` writes the first N /reject
 records per (reason, why) each second in full and sums the rest in one summary record per
-second (`suppressed`); `reject_counts` adds both back up, exactly.
+second (`suppressed`); `reject_counts` adds both back up, exactly. The budget is a rate, like
+journald's: a flood of R kinds lasting D s writes at most R (N + 1) (D + 1) records
+(`RejectRecorder.max_records`), however many frames it holds; a longer flight's log is longer.
 """
 
 from __future__ import annotations
@@ -318,6 +320,7 @@ class _RejectWindow:
     last_t_s: float = 0.0
     count: int = 0
     link_address: str = ""
+    flushed: bool = False  #: `flush` wrote its summary (later ones wait for its replacement)
 
 
 class RejectRecorder:
@@ -328,6 +331,10 @@ class RejectRecorder:
     many, `count` = the caller's running count at the last of them) when the window is over:
     at the next reject of that kind, at `flush(t_s)` or at `close(t_s)`. Call `admit()` for
     each reject; write the full record yourself when it says True.
+
+    A rate, not a count, on purpose: a flood late in a flight is recorded as fully as one at
+    its start, and disk use grows with the flood's duration, not its frame count
+    (`max_records`).
     """
 
     def __init__(self, flightlog: FlightLog, per_s: int = 20, window_s: float = 1.0) -> None:
@@ -360,12 +367,29 @@ class RejectRecorder:
         self.suppressed += 1
         return False
 
+    def max_records(self, span_s: float) -> int:
+        """The most /reject records one (reason, why) writes if its rejects span `span_s` s.
+
+        Each window starts at the first reject at least `window_s` after the previous window
+        started, so at most floor(span_s / window_s) + 1 windows open, each writing `per_s`
+        records in full, one summary, and one more summary only for rejects that reached it
+        after `flush` had summarised it.
+        """
+        if span_s < 0:
+            raise ValueError(f"span_s must be >= 0, got {span_s}")
+        return (math.floor(span_s / self.window_s) + 1) * (self.per_s + 2)
+
     def flush(self, t_s: float) -> None:
-        """Write the summaries of every window that is over by `t_s` (call about once a second)."""
-        for key, window in list(self._windows.items()):
-            if t_s - window.start_s >= self.window_s:
+        """Write the summaries of every window that is over by `t_s` (call about once a second).
+
+        The window stays (summarised once): a reject stamped inside it that is handled only
+        now (a frame queued while the caller's clock moved on) is still counted in that
+        window, not in a new one, and summed when the window is replaced or at `close`.
+        """
+        for key, window in self._windows.items():
+            if not window.flushed and t_s - window.start_s >= self.window_s:
                 self._summarise(key, window, t_s)
-                del self._windows[key]
+                window.flushed = True
 
     def close(self, t_s: float) -> None:
         """Write every pending summary (before the flight log closes)."""
@@ -386,6 +410,7 @@ class RejectRecorder:
             f" s after the first {self.per_s} (summed, not written one by one)",
         })  # fmt: skip
         self.summaries += 1
+        window.suppressed = 0
 
 
 def read_flightlog(path: str | Path, topics: set[str] | None = None) -> Iterator[LogRecord]:

@@ -1,4 +1,4 @@
-"""Who may speak: 100,000 forged, mutated and replayed frames at a running keyed daemon.
+"""Who may speak: 24,000 forged, mutated and replayed frames at a running keyed daemon.
 
 A real `Daemon` (in this process, its autopilot the built-in vehicle in another process) listens
 on an in-memory radio; the test is the attacker and the genuine neighbours on the same medium,
@@ -11,6 +11,7 @@ else. Then the same path without the daemon: rotation keys, allow-list, freshnes
 from __future__ import annotations
 
 import asyncio
+import bisect
 import secrets
 import socket
 import time
@@ -24,7 +25,7 @@ from companion.config import drone_config
 from companion.core.types import NeighbourMessage
 from companion.daemon import Daemon
 from companion.errors import MessageDecodeError
-from companion.flightlog import read_flightlog, reject_counts
+from companion.flightlog import FlightLog, RejectRecorder, read_flightlog, reject_counts
 from companion.keys import SwarmKeys, swarm_codec
 from radio_drivers.memory import MemoryMedium
 from tests.companion.test_daemon import Procs, procs  # noqa: F401 - the fixture
@@ -33,7 +34,9 @@ from tests.conftest import free_port
 GENUINE = (2, 3, 4, 5)
 ROUND_S = 0.1  #: each genuine neighbour sends once per round of (simulated) wall time
 BAD_PER_ROUND = 80
-ROUNDS = 1250  #: 100,000 bad frames, 5,000 genuine
+#: 24,000 bad frames, 1,200 genuine: every refusal reason at least ~300 times (what the flood
+#: test needs; 100,000 took 70 s on a loaded 2-core machine and tested nothing more)
+ROUNDS = 300
 ROUNDS_PER_BATCH = 10  #: < the radio queue (1024 frames): the test never overflows it
 T0 = 1_800_000_000.0
 
@@ -137,7 +140,56 @@ class Attacker:
         return pick[:16], "untagged"  # an old-frame kind before there is history
 
 
-async def test_100k_bad_frames_at_a_running_daemon_none_accepted_none_lost(tmp_path, procs):  # noqa: F811
+def assert_within_reject_budget(records: list[dict], recorder: RejectRecorder) -> None:
+    """The /reject records keep the recorder's documented budget, whatever the flood's speed.
+
+    Per (reason, why): windows are rebuilt from the full records' own times (a window starts
+    at the first reject `window_s` or more after the previous one started); each holds at most
+    `per_s` in full and two summaries, and the total stays within `max_records` of the span
+    the rejects took.
+    """
+    by_kind: dict[tuple[str, str], list[dict]] = {}
+    for rec in records:
+        by_kind.setdefault((rec["reason"], rec["why"]), []).append(rec)
+    for kind, recs in by_kind.items():
+        full = sorted(r["t_s"] for r in recs if "suppressed" not in r)
+        starts: list[float] = []
+        in_window = 0
+        for t_s in full:
+            if not starts or t_s - starts[-1] >= recorder.window_s:
+                starts.append(t_s)
+                in_window = 0
+            in_window += 1
+            assert in_window <= recorder.per_s, (kind, t_s)
+        summaries = Counter(
+            bisect.bisect_right(starts, r["first_t_s"]) for r in recs if "suppressed" in r
+        )
+        assert max(summaries.values(), default=0) <= 2, (kind, summaries)
+        last_s = max(r.get("last_t_s", r["t_s"]) for r in recs)
+        assert len(recs) <= recorder.max_records(last_s - full[0]), (kind, len(recs))
+
+
+def test_reject_budget_bounds_the_worst_timing(tmp_path):
+    """Rejects spaced to open the most windows stay within max_records, and none is lost."""
+    path = tmp_path / "budget.mcap"
+    times = [w * 1.0 + i * 0.01 for w in range(5) for i in range(10)]  # 5 windows, 10 each
+    with FlightLog(path, clock_t_s=0.0) as flog:
+        recorder = RejectRecorder(flog, per_s=3, window_s=1.0)
+        for n, t_s in enumerate(times, 1):
+            if n == 46:  # the caller's flush runs ahead of the last window's frames
+                recorder.flush(times[-1] + 1.0)
+            if recorder.admit(t_s, "auth", "bad_tag", n):
+                flog.write("/reject", t_s, {"reason": "auth", "why": "bad_tag", "count": n})
+        recorder.close(times[-1] + 1.0)
+    records = [r.data for r in read_flightlog(path, {"/reject"})]
+    # 5 windows of 3 in full + 1 summary, and the late frames' second summary in the last
+    assert len(records) == 5 * (3 + 1) + 1 <= recorder.max_records(times[-1] - times[0])
+    assert_within_reject_budget(records, recorder)
+    assert reject_counts(path) == {("auth", "bad_tag"): 50}
+    assert recorder.max_records(0.0) == 5 and recorder.max_records(0.999) == 5
+
+
+async def test_bad_frame_flood_at_a_running_daemon_none_accepted_none_lost(tmp_path, procs):  # noqa: F811
     key = secrets.token_bytes(32)
     key_path = tmp_path / "swarm.key"
     key_path.write_text(f"current {key.hex()}\n")
@@ -190,20 +242,20 @@ async def test_100k_bad_frames_at_a_running_daemon_none_accepted_none_lost(tmp_p
         daemon.stop("test over")
         await asyncio.wait_for(run, 30.0)
 
-    assert sum(expected.values()) == ROUNDS * BAD_PER_ROUND == 100_000
+    assert sum(expected.values()) == ROUNDS * BAD_PER_ROUND == 24_000
     assert daemon.radio is None or daemon.radio.stats.dropped == 0
     stats = daemon.codec.stats
-    assert stats.accepted == genuine_sent == len(attacker.genuine) == 5_000  # none lost
+    assert stats.accepted == genuine_sent == len(attacker.genuine) == 1_200  # none lost
     assert dict(stats.rejected) == dict(expected)  # none accepted, each for the right reason
     for reason in protocol.REJECT_REASONS:
         if reason != "unexpected_tag":  # a keyed receiver cannot see that one
-            assert expected[reason] > 300, (reason, expected)
-    assert daemon.stats.received == 5_000
-    assert sum(daemon.stats.rejected.values()) == 100_000
+            assert expected[reason] > 250, (reason, expected)
+    assert daemon.stats.received == 1_200
+    assert sum(daemon.stats.rejected.values()) == 24_000
     # the flight log: every genuine message reached the Brain's input, exactly, and nothing else
     log_path = tmp_path / "auth.mcap"
     receptions = [r.data for r in read_flightlog(log_path, {"/reception"})]
-    assert len(receptions) == 5_000
+    assert len(receptions) == 1_200
     for rec in receptions:
         msg = attacker.genuine[(rec["sender_id"], rec["seq"])]
         assert rec["vx_body_mps"] == pytest.approx(msg.vx_body_mps, abs=0.006)
@@ -212,7 +264,12 @@ async def test_100k_bad_frames_at_a_running_daemon_none_accepted_none_lost(tmp_p
     assert {(r["sender_id"], r["seq"]) for r in receptions} == set(attacker.genuine)
     whys = reject_counts(log_path, "why")  # records in full + rate-limited summaries
     assert whys == expected
-    assert len(list(read_flightlog(log_path, {"/reject"}))) < 10_000  # a flood fills no disk
+    # a flood fills no disk: the log keeps the recorder's budget over the time the flood took
+    # (a rate: a slower machine spreads the same frames over more seconds, more records)
+    assert daemon.rejects is not None
+    assert_within_reject_budget(
+        [r.data for r in read_flightlog(log_path, {"/reject"})], daemon.rejects
+    )
     stopping = [
         r.data for r in read_flightlog(log_path, {"/event"}) if r.data["kind"] == "stopping"
     ]
