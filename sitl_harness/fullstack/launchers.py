@@ -8,7 +8,8 @@ on zenoh for the air node), plus the MAVLink connection string its daemon uses:
   free loopback port, truth published by the vehicle itself.
 - `ardupilot`: stock ArduPilot Copter SITL (`arducopter`), instance `-I i`, MAVLink on TCP
   5760 + 10 i (SERIAL0, its first port: it boots once a client connects there), truth read by a
-  bridge from its spare port 5762 + 10 i (SERIAL1), each instance in its own working directory
+  bridge from its spare port 5762 + 10 i (SERIAL1: SIMSTATE, the simulator's own state, else
+  LOCAL_POSITION_NED, the EKF's; `TruthAssembler`), each instance in its own working directory
   (eeprom.bin), `--sysid` = swarm id, homes at the arena corners converted to lat/lon around one
   shared origin. See FACTS.md for its start-up timing (about 42 s before GUIDED arming).
 - `px4`: PX4 SITL with its SIH model (`px4 -i i`), MAVLink onboard link UDP 14540 + i for the
@@ -29,9 +30,11 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from sitl_harness.errors import ParameterError
 from sitl_harness.fullstack.processes import ChildSpec
+from sitl_harness.truth import TruthPose
 
 #: metres per degree of latitude (spherical earth, fine for a room-sized arena)
 M_PER_DEG_LAT = 111_320.0
@@ -108,6 +111,17 @@ def ne_to_lat_lon(
     lat = lat0 + north_m / M_PER_DEG_LAT
     lon = lon0 + east_m / (M_PER_DEG_LAT * math.cos(math.radians(lat0)))
     return lat, lon
+
+
+def lat_lon_to_ne(
+    lat_deg: float, lon_deg: float, origin: Sequence[float] = DEFAULT_ORIGIN_LAT_LON_ALT
+) -> tuple[float, float]:
+    """The inverse of `ne_to_lat_lon`: a latitude/longitude as (north, east) metres of the
+    shared frame around `origin` (flat earth, the same constants)."""
+    lat0, lon0 = origin[0], origin[1]
+    north_m = (lat_deg - lat0) * M_PER_DEG_LAT
+    east_m = (lon_deg - lon0) * M_PER_DEG_LAT * math.cos(math.radians(lat0))
+    return north_m, east_m
 
 
 class Launcher:
@@ -256,6 +270,7 @@ class ArduPilotLauncher(Launcher):
             [
                 self.ctx.python, "-m", "sitl_harness.fullstack.launchers", "truth-bridge",
                 "--mavlink", f"tcp:127.0.0.1:{self.mavlink_port(slot) + 2}",
+                "--origin", f"{self.origin[0]!r},{self.origin[1]!r}",
                 "--node", slot.name,
                 "--home", f"{slot.home_ne_m[0]},{slot.home_ne_m[1]}",
                 "--swarm", self.ctx.swarm,
@@ -326,14 +341,97 @@ class Px4Launcher(Launcher):
         return [sitl, bridge]
 
 
+#: SIMSTATE silent this long: its last sample is no longer the truth (LOCAL_POSITION_NED is)
+SIMSTATE_STALE_S = 1.0
+#: positions flowing this long without any SIMSTATE: say once that truth is the EKF's
+SIMSTATE_WAIT_S = 3.0
+
+
+class TruthAssembler:
+    """Turns a SITL's MAVLink stream into `TruthPose`s, preferring the simulator's own state.
+
+    ArduPilot SITL streams SIMSTATE, the simulator's true attitude and lat/lng (degE7): its
+    (north, east) around the shared `origin` and its yaw are the truth whenever it arrived
+    within `SIMSTATE_STALE_S`. SIMSTATE carries neither height nor velocity: those come from
+    LOCAL_POSITION_NED (the autopilot's EKF, 2-4 cm from truth in FACTS.md), zero before it
+    flows (the vehicle cannot arm before then). Without SIMSTATE (PX4, or a SITL that never
+    sends it) LOCAL_POSITION_NED + `home_ne_m` and ATTITUDE's yaw are the truth, and `note`
+    says so once after `SIMSTATE_WAIT_S` of positions.
+    """
+
+    def __init__(
+        self, node: str, home_ne_m: tuple[float, float],
+        origin: Sequence[float] = DEFAULT_ORIGIN_LAT_LON_ALT, sysid: int | None = None,
+    ) -> None:  # fmt: skip
+        self.node, self.home_ne_m, self.origin, self.sysid = node, home_ne_m, tuple(origin), sysid
+        self.armed = False
+        self.attitude_yaw_rad = 0.0
+        self.ekf: tuple[float, float, float, float, float] | None = None  #: n, e, h, vn, ve
+        self.simstate_t_s = -math.inf  #: when SIMSTATE last arrived
+        self.first_position_t_s: float | None = None
+        self.last_position_t_s = -math.inf  #: when either source last gave a position
+        self.source = ""  #: "SIMSTATE" or "LOCAL_POSITION_NED": what the last pose came from
+        self.note = ""  #: a line for the log when the choice changes (read and clear it)
+        self._warned = False
+
+    def feed(self, msg: Any, now_s: float) -> TruthPose | None:
+        """One MAVLink message in (any type); the pose it completes out, or None."""
+        if self.sysid is None:
+            self.sysid = msg.get_srcSystem()
+        if msg.get_srcSystem() != self.sysid:
+            return None
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            self.armed = bool(msg.base_mode & 128)
+        elif kind == "ATTITUDE":
+            self.attitude_yaw_rad = float(msg.yaw)
+        elif kind == "LOCAL_POSITION_NED":
+            home_n, home_e = self.home_ne_m
+            self.ekf = (home_n + msg.x, home_e + msg.y, -msg.z, msg.vx, msg.vy)
+            if self.first_position_t_s is None:
+                self.first_position_t_s = now_s
+            if now_s - self.simstate_t_s > SIMSTATE_STALE_S:
+                return self._pose(now_s, "LOCAL_POSITION_NED", *self.ekf[:2],
+                                  self.attitude_yaw_rad)  # fmt: skip
+        elif kind == "SIMSTATE":
+            self.simstate_t_s = now_s
+            north_m, east_m = lat_lon_to_ne(msg.lat * 1e-7, msg.lng * 1e-7, self.origin)
+            return self._pose(now_s, "SIMSTATE", north_m, east_m, float(msg.yaw))
+        return None
+
+    def _pose(
+        self, now_s: float, source: str, north_m: float, east_m: float, yaw_rad: float
+    ) -> TruthPose:
+        if source != self.source:
+            self.note = f"truth from {source}" + (
+                " (the simulator's own state)" if source == "SIMSTATE" else ""
+            )
+        if (
+            source == "LOCAL_POSITION_NED" and not self._warned
+            and self.first_position_t_s is not None
+            and now_s - self.first_position_t_s >= SIMSTATE_WAIT_S
+        ):  # fmt: skip
+            self._warned = True
+            self.note = (
+                f"no SIMSTATE in {SIMSTATE_WAIT_S:g} s of positions: truth falls back to "
+                "LOCAL_POSITION_NED, the autopilot's EKF estimate, not the simulator's state"
+            )
+        self.source, self.last_position_t_s = source, now_s
+        _, _, height_m, vn_mps, ve_mps = self.ekf or (0.0, 0.0, 0.0, 0.0, 0.0)
+        return TruthPose(self.node, now_s, north_m, east_m, height_m, yaw_rad, vn_mps, ve_mps,
+                         self.armed)  # fmt: skip
+
+
 def truth_bridge(
     mavlink: str, node: str, home_ne_m: tuple[float, float], swarm: str, zenoh_endpoint: str,
     sysid: int | None = None, rate_hz: float = 25.0,
+    origin: Sequence[float] = DEFAULT_ORIGIN_LAT_LON_ALT,
 ) -> None:  # fmt: skip
     """Read a real SITL's pose over MAVLink and publish it as `TruthPose` (until killed).
 
-    The SITL's LOCAL_POSITION_NED has its own home as origin; adding `home_ne_m` puts it in the
-    shared arena frame. Heights are -z (up).
+    `TruthAssembler` picks the source: SIMSTATE (converted around `origin`, the point the
+    SITL's home was placed around) when the SITL sends it, else LOCAL_POSITION_NED, whose
+    origin is the SITL's own home: adding `home_ne_m` puts it in the shared arena frame.
     """
     import time
 
@@ -341,7 +439,7 @@ def truth_bridge(
     import zenoh
     from pymavlink import mavutil
 
-    from sitl_harness.truth import TruthPose, truth_key
+    from sitl_harness.truth import truth_key
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
@@ -362,43 +460,39 @@ def truth_bridge(
         link.mav.heartbeat_send(18, 8, 0, 0, 0)  # MAV_TYPE_ONBOARD_CONTROLLER, AUTOPILOT_INVALID
 
     heartbeat()
-    while link.wait_heartbeat(timeout=1.0) is None:
+    while (first := link.wait_heartbeat(timeout=1.0)) is None:
         heartbeat()
     target = sysid if sysid is not None else link.target_system
+    truth = TruthAssembler(node, home_ne_m, origin, target)
+    truth.feed(first, time.monotonic())  # its armed flag, before the next one a second later
 
     def request_streams() -> None:  # SITL drops requests made before it is ready: repeat them
-        for msg_id in (32, 30):  # LOCAL_POSITION_NED, ATTITUDE
+        for msg_id in (32, 30, 164):  # LOCAL_POSITION_NED, ATTITUDE, SIMSTATE
             link.mav.command_long_send(
                 target, 1, 511, 0, msg_id, 1e6 / rate_hz, 0, 0, 0, 0, 0
             )  # MAV_CMD_SET_MESSAGE_INTERVAL
 
     print(f"truth bridge {node}: publishing", flush=True)
-    yaw, armed, pos = 0.0, False, None
-    last_hb = last_request = last_position = -math.inf
+    last_hb = last_request = -math.inf
     while True:
         now = time.monotonic()
         if now - last_hb >= 1.0:
             heartbeat()
             last_hb = now
-        if now - last_position > 2.0 and now - last_request >= 2.0:
+        if now - truth.last_position_t_s > 2.0 and now - last_request >= 2.0:
             request_streams()  # until positions flow (ArduPilot: ~42 s after boot), and again
             last_request = now  # whenever they stop
         msg = link.recv_match(  # blocking: without it pymavlink returns at once (a busy loop)
-            type=["LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT"], blocking=True, timeout=1.0
-        )
-        if msg is None or msg.get_srcSystem() != target:
+            type=["LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT", "SIMSTATE"],
+            blocking=True, timeout=1.0,
+        )  # fmt: skip
+        if msg is None:
             continue
-        kind = msg.get_type()
-        if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
-            armed = bool(msg.base_mode & 128)
-        elif kind == "ATTITUDE":
-            yaw = float(msg.yaw)
-        elif kind == "LOCAL_POSITION_NED":
-            pos, last_position = msg, time.monotonic()
-            pose = TruthPose(
-                node, time.monotonic(), home_ne_m[0] + pos.x, home_ne_m[1] + pos.y, -pos.z,
-                yaw, pos.vx, pos.vy, armed,
-            )  # fmt: skip
+        pose = truth.feed(msg, time.monotonic())
+        if truth.note:
+            print(f"truth bridge {node}: {truth.note}", flush=True)
+            truth.note = ""
+        if pose is not None:
             pub.put(pose.encode())
 
 
@@ -414,10 +508,18 @@ def _main(argv: Sequence[str] | None = None) -> int:
     tb.add_argument("--swarm", required=True)
     tb.add_argument("--zenoh", required=True)
     tb.add_argument("--sysid", type=int, default=None)
+    tb.add_argument(
+        "--origin", default=",".join(f"{v:g}" for v in DEFAULT_ORIGIN_LAT_LON_ALT[:2]),
+        help="LAT,LON the SITL homes were placed around (SIMSTATE is converted around it)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     north, east = (float(v) for v in args.home.split(","))
+    origin = tuple(float(v) for v in args.origin.split(","))
     try:
-        truth_bridge(args.mavlink, args.node, (north, east), args.swarm, args.zenoh, args.sysid)
+        truth_bridge(
+            args.mavlink, args.node, (north, east), args.swarm, args.zenoh, args.sysid,
+            origin=origin,
+        )  # fmt: skip
     except KeyboardInterrupt:
         return 0
     return 0
