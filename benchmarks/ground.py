@@ -15,7 +15,16 @@
 - `param_set_rtt_ms_p50/p99`: PARAM_SET -> PARAM_VALUE round trip to one companion, with the
   20 drones talking (`..._baseline`: with one). The fake companion answers at once, so this is
   the ground's and the link's share; H1's daemon answers from its own loop (add its step time).
-- `messages_per_s`, `record_messages`, `load_average`.
+- `messages_per_s`, `record_messages`, `load_average`;
+- `pipeline_*`: the same 20-drone second of traffic (one of each message per drone and
+  companion, 4 (N - 1) estimate values per companion) through the ground's stages in this
+  process, without sockets or threads, in microseconds per message: `parse` (pymavlink),
+  `view`, `record` (all of it, MCAP included), `record_encode` (building and encoding the
+  JSON) beside `record_encode_plain` (`to_dict()` and `json.dumps` with options: what it did
+  before), and per redraw `truth_ms` (`true_relatives`, one array
+  operation) beside `truth_pairwise_ms` (`true_relative` per pair, as before) and `render_ms`
+  (the whole table); ratios in `pipeline_speedup`. Same run, same load: those ratios are what
+  to compare across machines.
 
 Usage: `.venv/bin/python benchmarks/ground.py [--drones 20] [--seconds 15]`. The fake swarm is
 started with the same supervision as `swarmlink sim` (it dies with this script).
@@ -145,6 +154,86 @@ def watch(drones: int, seconds: float, measure_params: bool) -> dict:
     return res
 
 
+def pipeline(drones: int, repeats: int = 5) -> dict:
+    """Per-stage cost of one second of `drones` drones' traffic (see the module docstring)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    from ground.record import message_record
+    from ground.view import SwarmView
+
+    class Sink:
+        def write(self, data: bytes) -> None:
+            pass
+
+    tx = apm.MAVLink(Sink())
+    packets = []
+    for s in range(1, drones + 1):
+        tx.srcSystem, tx.srcComponent = s, 1
+        packets += [m.pack(tx) for m in (
+            tx.heartbeat_encode(2, 3, 137, 4, 4),
+            tx.sys_status_encode(0, 0, 0, 500, 11800, -1, 87, 0, 0, 0, 0, 0, 0),
+            tx.local_position_ned_encode(1000, 0.3 * s, 0.2 * s, -1.0, 0.1, 0.2, 0.0),
+            tx.attitude_encode(1000, 0.0, 0.0, 0.1 * s, 0.0, 0.0, 0.0),
+        )]  # fmt: skip
+        tx.srcComponent = 191
+        packets.append(tx.heartbeat_encode(18, 8, 0, 0, 4).pack(tx))
+        for n in range(1, drones + 1):
+            if n != s:
+                for name, value in ((f"R{n}", 2.0), (f"B{n}", 30.0), (f"RSD{n}", 0.3),
+                                    (f"BSD{n}", 8.0)):  # fmt: skip
+                    packets.append(tx.named_value_float_encode(1000, name.encode(), value).pack(tx))
+    n_msg = len(packets)
+
+    def per_msg_us(fn: object, items: list) -> float:
+        best = float("inf")
+        for _ in range(repeats):  # the best of a few: the least disturbed by other work
+            t = time.perf_counter()
+            for item in items:
+                fn(item)  # type: ignore[operator]
+            best = min(best, time.perf_counter() - t)
+        return 1e6 * best / len(items)
+
+    rx = apm.MAVLink(Sink())
+    rx.robust_parsing = True
+    msgs = [m for p in packets for m in (rx.parse_buffer(p) or [])]
+    out = {"parse": per_msg_us(rx.parse_buffer, packets)}
+    view = SwarmView()
+    out["view"] = per_msg_us(lambda m: view.handle(m, "udpin:0.0.0.0:14550", 1.0), msgs)
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = GroundRecorder(Path(tmp) / "p.mcap")
+        out["record"] = per_msg_us(lambda m: rec.message(m, "udpin:0.0.0.0:14550", 1.0), msgs)
+
+        rec.close()
+    from ground.record import _ENCODER
+
+    def encode(m: object) -> None:  # what changed, alone: building and encoding the record
+        _ENCODER.encode(message_record(m, "udpin:0.0.0.0:14550", 1.0))
+
+    def encode_plain(m: object) -> None:  # as before: to_dict(), json.dumps with options
+        fields = m.to_dict()  # type: ignore[attr-defined]
+        fields.pop("mavpackettype", None)
+        body = {"t_s": 1.0, "endpoint": "udpin:0.0.0.0:14550", "sysid": 1, "compid": 1,
+                **fields}  # fmt: skip
+        json.dumps(body, separators=(",", ":"), allow_nan=False)
+
+    out["record_encode"] = per_msg_us(encode, msgs)
+    out["record_encode_plain"] = per_msg_us(encode_plain, msgs)
+    pairs = [(s, n) for s in range(1, drones + 1) for n in range(1, drones + 1) if s != n]
+    out["truth_ms"] = per_msg_us(lambda _: view.true_relatives(), [0]) / 1000.0
+    out["truth_pairwise_ms"] = (
+        per_msg_us(lambda _: [view.true_relative(a, b) for a, b in pairs], [0]) / 1000.0
+    )
+    out["render_ms"] = per_msg_us(lambda _: render(view, 1.0), [0]) / 1000.0
+    res = {f"pipeline_{k}": round(v, 2) for k, v in out.items()}
+    res["pipeline_messages"] = n_msg
+    res["pipeline_speedup"] = {
+        "record_encode": round(out["record_encode_plain"] / out["record_encode"], 2),
+        "truth": round(out["truth_pairwise_ms"] / out["truth_ms"], 1),
+    }
+    return res
+
+
 def _pct(values: np.ndarray, q: float) -> float | None:
     """A percentile, rounded; None when there is nothing (one drone has no neighbour)."""
     return round(float(np.percentile(values, q)), 1) if values.size else None
@@ -154,12 +243,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--drones", type=int, default=20)
     ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--pipeline-only", action="store_true", help="only the in-process stages")
     args = ap.parse_args(argv)
+    if args.pipeline_only:
+        print(json.dumps({"drones": args.drones, **pipeline(args.drones)}))
+        return 0
     load0 = round(os.getloadavg()[0], 2)
     progress(f"baseline: 1 drone, {args.seconds:g} s")
     base = watch(1, args.seconds, measure_params=True)
     progress(f"{args.drones} drones, {args.seconds:g} s")
     full = watch(args.drones, args.seconds, measure_params=True)
+    progress("pipeline stages, in this process")
+    stages = pipeline(args.drones)
     base_cpu = base["cpu_percent_one_core"]
     print(json.dumps({
         "drones": args.drones,
@@ -173,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         "param_set_rtt_ms_p99_baseline": base.get("param_set_rtt_ms_p99"),
         "load_average": [load0, round(os.getloadavg()[0], 2)],
         "cpus": os.cpu_count(),
+        **stages,
     }))  # fmt: skip
     return 0
 

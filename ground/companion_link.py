@@ -23,6 +23,7 @@ The ground sends, to component 191 of one system or of every companion:
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -74,16 +75,27 @@ class EstimateValue:
     time_boot_ms: int
 
 
-def decode_estimate(name: str | bytes, value: float, time_boot_ms: int) -> EstimateValue | None:
-    """A NAMED_VALUE_FLOAT's fields as an estimate value (degrees turned to radians); None if
-    the name is not one of the companion's or the value not a finite number."""
+@functools.lru_cache(maxsize=4096)
+def _estimate_name(name: str | bytes) -> tuple[int, str, bool] | None:
+    """(neighbour id, field, in degrees) of a value name, or None; cached: a swarm of N uses
+    only 4 (N - 1) names, and the ground reads thousands of them a second."""
     if isinstance(name, bytes):
         name = name.decode("ascii", "replace")
     m = _ESTIMATE_NAME.match(name.rstrip("\x00").strip())
-    if m is None or not math.isfinite(float(value)):
+    if m is None:
         return None
-    v = math.radians(float(value)) if m[1] in ("B", "BSD") else float(value)
-    return EstimateValue(int(m[2]), _FIELD[m[1]], v, int(time_boot_ms))
+    return int(m[2]), _FIELD[m[1]], m[1] in ("B", "BSD")
+
+
+def decode_estimate(name: str | bytes, value: float, time_boot_ms: int) -> EstimateValue | None:
+    """A NAMED_VALUE_FLOAT's fields as an estimate value (degrees turned to radians); None if
+    the name is not one of the companion's or the value not a finite number."""
+    parsed = _estimate_name(name)
+    if parsed is None or not math.isfinite(float(value)):
+        return None
+    neighbour_id, field, degrees = parsed
+    v = math.radians(float(value)) if degrees else float(value)
+    return EstimateValue(neighbour_id, field, v, int(time_boot_ms))
 
 
 def decode_estimate_value(msg: Any) -> EstimateValue | None:

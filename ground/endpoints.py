@@ -135,6 +135,36 @@ def check_bindable(endpoint: Endpoint) -> None:
         ) from None
 
 
+def _counting_post(conn: Any) -> Callable[[Any], None]:
+    """A stand-in for pymavlink's `post_message` that keeps only its loss count.
+
+    pymavlink's own files every message into per-system state, copying each one with an
+    instance field (a NAMED_VALUE_FLOAT per name): over a third of the cost of receiving a
+    message, for state the ground never reads (it keeps its own `SwarmView`). What stays:
+    `mav_count` and `mav_loss` (sequence gaps per source), as pymavlink counts them, and an
+    (empty) entry per system, without which `recv_match` drops that system's messages.
+    """
+    from pymavlink.mavutil import mavfile_state
+
+    last_seq: dict[tuple[int, int], int] = conn.last_seq
+    systems: dict[int, Any] = conn.sysid_state
+
+    def post(msg: Any) -> None:
+        sysid = msg.get_srcSystem()
+        if sysid not in systems:
+            systems[sysid] = mavfile_state()
+        if msg.get_msgId() < 0:  # BAD_DATA and unknown messages carry no sequence
+            return
+        src = (sysid, msg.get_srcComponent())
+        seq, prev = msg.get_seq(), last_seq.get(src)
+        if prev is not None:
+            conn.mav_loss += (seq - prev - 1) % 256
+        last_seq[src] = seq
+        conn.mav_count += 1
+
+    return post
+
+
 #: callback(endpoint link, message, receive time by time.monotonic())
 OnMessage = Callable[["EndpointLink", Any, float], None]
 #: callback(endpoint link, up: bool, why)
@@ -207,6 +237,7 @@ class EndpointLink:
             kwargs["baud"] = ep.baud
         conn = mavutil.mavlink_connection(ep.url, **kwargs)
         conn.robust_parsing = True
+        conn.post_message = _counting_post(conn)
         sock = getattr(conn, "port", None)
         if ep.kind in ("udpin", "udpout") and isinstance(sock, socket.socket):
             # 20 drones send ~2,500 datagrams/s: the default buffer overflows in a short stall

@@ -86,6 +86,7 @@ class FoxgloveView:
         from foxglove.messages import SceneUpdate
 
         entities = []
+        truths = view.true_relatives()
         for sysid, v in sorted(view.vehicles.items()):
             state = {
                 "t_s": now_s,
@@ -107,7 +108,7 @@ class FoxgloveView:
             for nid, e in sorted(v.companion.estimates.items()):
                 if not e.complete:
                     continue
-                truth = view.true_relative(sysid, nid)
+                truth = truths.get((sysid, nid))
                 self._channel(f"/drone/{sysid}/estimate/{nid}").log(
                     {
                         "t_s": now_s,

@@ -47,17 +47,30 @@ def _hex(value: Any) -> str:
     raise TypeError(f"cannot record a {type(value).__name__}")
 
 
+#: one encoder for every record: `json.dumps` with options builds a new one per call
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_hex)
+
+
 def message_record(msg: Any, endpoint: str, t_s: float) -> dict[str, Any]:
-    """The JSON body of one MAVLink message as it is recorded (cleaned when it is written)."""
-    fields = msg.to_dict()
-    fields.pop("mavpackettype", None)
-    return {
+    """The JSON body of one MAVLink message as it is recorded (cleaned when it is written):
+    the fields `msg.to_dict()` gives, read straight from the message (no copy to pop from)."""
+    record = {
         "t_s": t_s,
         "endpoint": endpoint,
         "sysid": msg.get_srcSystem(),
         "compid": msg.get_srcComponent(),
-        **fields,
     }
+    fields = getattr(msg, "_fieldnames", None)
+    if fields is None:  # not a generated pymavlink message (BAD_DATA and the like)
+        record.update(msg.to_dict())
+        record.pop("mavpackettype", None)
+        return record
+    for name in fields:
+        value = getattr(msg, name)
+        if isinstance(value, bytes):  # as pymavlink's format_attr: text without its padding
+            value = value.decode(errors="backslashreplace").rstrip("\x00")
+        record[name] = value
+    return record
 
 
 class GroundRecorder:
@@ -84,7 +97,7 @@ class GroundRecorder:
     def write(self, topic: str, record: dict[str, Any]) -> None:
         """Append one JSON record (it carries its monotonic `t_s`)."""
         try:  # fast path: finite numbers, text, lists (bytes as hex)
-            text = json.dumps(record, separators=(",", ":"), allow_nan=False, default=_hex)
+            text = _ENCODER.encode(record)
         except ValueError:  # a NaN or infinity somewhere: written as null
             text = json.dumps(_clean(record), separators=(",", ":"))
         data = text.encode()

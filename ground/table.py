@@ -43,6 +43,7 @@ def render(view: SwarmView, now_s: float) -> str:
         f"{'position (N, E, alt) m':<32} heard"
     )
     lines = [head, "-" * len(head)]
+    truths = view.true_relatives()
     for sysid in sorted(view.vehicles):
         v = view.vehicles[sysid]
         lines.append(_vehicle_line(v, now_s))
@@ -56,7 +57,7 @@ def render(view: SwarmView, now_s: float) -> str:
             sd = ""
             if math.isfinite(e.range_sd_m) and math.isfinite(e.bearing_sd_rad):
                 sd = f" (sd {e.range_sd_m:.2f} m, {math.degrees(e.bearing_sd_rad):.1f} deg)"
-            truth = view.true_relative(sysid, nid)
+            truth = truths.get((sysid, nid))
             true_s = "" if truth is None else (
                 f"  true {truth[0]:5.2f} m {math.degrees(truth[1]):+6.1f} deg"
             )  # fmt: skip

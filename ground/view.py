@@ -239,6 +239,32 @@ class SwarmView:
         rel = true_rel_body_m(pos, np.array([rx.yaw_rad, 0.0]))[0, 1]
         return float(np.hypot(rel[0], rel[1])), float(np.arctan2(rel[1], rel[0]))
 
+    def true_relatives(self) -> dict[tuple[int, int], tuple[float, float]]:
+        """`true_relative` of every (rx, tx) pair it is defined for, in one array operation
+        per position frame (what a redraw needs: 380 pairs of 20 drones one by one cost the
+        table 0.1 s and the Foxglove view five times that per second)."""
+        out: dict[tuple[int, int], tuple[float, float]] = {}
+        for source in ("local", "global"):
+            vs = [v for v in self.vehicles.values()
+                  if v.position_source == source and v.has_position]  # fmt: skip
+            if len(vs) < 2:
+                continue
+            pos = np.array([[v.north_m, v.east_m] for v in vs])
+            yaw = np.array([v.yaw_rad if math.isfinite(v.yaw_rad) else 0.0 for v in vs])
+            rel = true_rel_body_m(pos, yaw)
+            rng, brg = (
+                np.hypot(rel[..., 0], rel[..., 1]).tolist(),
+                np.arctan2(rel[..., 1], rel[..., 0]).tolist(),
+            )
+            ids = [v.system_id for v in vs]
+            for i, rx in enumerate(vs):
+                if not math.isfinite(rx.yaw_rad):
+                    continue
+                for j, tx_id in enumerate(ids):
+                    if j != i:
+                        out[rx.system_id, tx_id] = (rng[i][j], brg[i][j])
+        return out
+
     def _event(self, t_s: float, sysid: int, kind: str, text: str, severity: int = 6) -> None:
         self._events.append(Event(t_s, sysid, kind, text, severity))
 
