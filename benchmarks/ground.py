@@ -18,7 +18,9 @@
 - `messages_per_s`, `record_messages`, `load_average`;
 - `pipeline_*`: the same 20-drone second of traffic (one of each message per drone and
   companion, 4 (N - 1) estimate values per companion) through the ground's stages in this
-  process, without sockets or threads, in microseconds per message: `parse` (pymavlink),
+  process, without threads, in microseconds per message: `receive` (a loopback UDP socket
+  read by `recv_match`, as the endpoint thread does) beside `receive_plain` (with pymavlink's
+  own per-system bookkeeping, as before), `parse` (pymavlink's parser alone),
   `view`, `record` (all of it, MCAP included), `record_encode` (building and encoding the
   JSON) beside `record_encode_plain` (`to_dict()` and `json.dumps` with options: what it did
   before), and per redraw `truth_ms` (`true_relatives`, one array
@@ -198,6 +200,8 @@ def pipeline(drones: int, repeats: int = 5) -> dict:
     rx.robust_parsing = True
     msgs = [m for p in packets for m in (rx.parse_buffer(p) or [])]
     out = {"parse": per_msg_us(rx.parse_buffer, packets)}
+    out["receive"] = _receive_us(packets, counting=True, repeats=repeats)
+    out["receive_plain"] = _receive_us(packets, counting=False, repeats=repeats)
     view = SwarmView()
     out["view"] = per_msg_us(lambda m: view.handle(m, "udpin:0.0.0.0:14550", 1.0), msgs)
     with tempfile.TemporaryDirectory() as tmp:
@@ -230,8 +234,35 @@ def pipeline(drones: int, repeats: int = 5) -> dict:
     res["pipeline_speedup"] = {
         "record_encode": round(out["record_encode_plain"] / out["record_encode"], 2),
         "truth": round(out["truth_pairwise_ms"] / out["truth_ms"], 1),
+        "receive": round(out["receive_plain"] / out["receive"], 2),
     }
     return res
+
+
+def _receive_us(packets: list[bytes], counting: bool, repeats: int) -> float:
+    """Microseconds per message read by `recv_match` from a real loopback UDP socket, with
+    the ground's counting `post_message` or pymavlink's own (`counting=False`)."""
+    from pymavlink import mavutil
+
+    from ground.endpoints import _counting_post
+
+    port = free_udp_port()
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    if counting:
+        conn.post_message = _counting_post(conn)
+    best = float("inf")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as out:
+        for _ in range(repeats):
+            for p in packets:
+                out.sendto(p, ("127.0.0.1", port))
+            time.sleep(0.2)  # all queued in the socket before the clock starts
+            t, n = time.perf_counter(), 0
+            while conn.recv_match(blocking=False) is not None:
+                n += 1
+            best = min(best, (time.perf_counter() - t) / max(n, 1))
+    conn.close()
+    return 1e6 * best
 
 
 def _pct(values: np.ndarray, q: float) -> float | None:
