@@ -10,13 +10,40 @@ The true pose is fixed: `TRUE_NE_M` from home, `TRUE_YAW_RAD`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402 - MAVLINK20 first
 
 from sitl_harness.fullstack.launchers import ne_to_lat_lon  # noqa: E402
+
+
+@contextlib.contextmanager
+def truth_router(zenoh_port: int, swarm: str, node: str) -> Iterator[tuple[str, list]]:
+    """A zenoh router on loopback collecting `node`'s TruthPoses: (its endpoint, the poses)."""
+    import zenoh
+
+    from sitl_harness.truth import TruthPose, truth_key
+
+    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    router = zenoh.open(conf)
+    poses: list[TruthPose] = []
+    sub = router.declare_subscriber(
+        truth_key(swarm, node), lambda s: poses.append(TruthPose.decode(s.payload.to_bytes()))
+    )
+    try:
+        yield endpoint, poses
+    finally:
+        sub.undeclare()
+        router.close()
+
 
 TRUE_NE_M = (1.5, 2.5)  #: from home
 TRUE_YAW_RAD = 0.6

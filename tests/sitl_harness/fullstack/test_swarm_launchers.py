@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from sitl_harness.errors import ParameterError
 from sitl_harness.fullstack.launchers import (
@@ -27,7 +26,7 @@ from sitl_harness.fullstack.launchers import (
 from sitl_harness.fullstack.processes import ChildSpec, Supervisor
 from sitl_harness.fullstack.run import free_ports, run_sim
 from sitl_harness.fullstack.scenario import Scenario
-from sitl_harness.truth import TruthPose, truth_key
+from tests.sitl_harness.fullstack.simstate_sitl import truth_router
 
 
 def _fake_binary(tmp_path: Path) -> Path:
@@ -72,35 +71,24 @@ def test_px4_command_lines(tmp_path):
 
 def test_truth_bridge_publishes_a_vehicle_pose(tmp_path):
     mav_port, zenoh_port = free_ports(2)
-    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
-    router = zenoh.open(conf)
-    poses: list[TruthPose] = []
-    sub = router.declare_subscriber(
-        truth_key("b", "7"), lambda s: poses.append(TruthPose.decode(s.payload.to_bytes()))
-    )
     python = sys.executable
-    try:
-        with Supervisor(tmp_path / "logs") as sup:
-            vehicle = sup.start(
-                ChildSpec("vehicle", [python, "-m", "swarmlink", "vehicle", "--flavour",
-                          "ardupilot", "--mavlink", f"tcpin:127.0.0.1:{mav_port}", "--id", "7",
-                          "--home", "1.0,2.0"])
-            )  # fmt: skip
-            sup.wait_for_log(vehicle, "listening", 60)
-            sup.start(
-                ChildSpec("bridge", [python, "-m", "sitl_harness.fullstack.launchers",
-                                    "truth-bridge",
-                          "--mavlink", f"tcp:127.0.0.1:{mav_port}", "--node", "7",
-                          "--home", "10,20", "--swarm", "b", "--zenoh", endpoint])
-            )  # fmt: skip
-            sup.wait_until(lambda: len(poses) >= 10, 60, "10 truth poses from the bridge")
-    finally:
-        sub.undeclare()
-        router.close()
+    with (
+        truth_router(zenoh_port, "b", "7") as (endpoint, poses),
+        Supervisor(tmp_path / "logs") as sup,
+    ):
+        vehicle = sup.start(
+            ChildSpec("vehicle", [python, "-m", "swarmlink", "vehicle", "--flavour",
+                      "ardupilot", "--mavlink", f"tcpin:127.0.0.1:{mav_port}", "--id", "7",
+                      "--home", "1.0,2.0"])
+        )  # fmt: skip
+        sup.wait_for_log(vehicle, "listening", 60)
+        sup.start(
+            ChildSpec("bridge", [python, "-m", "sitl_harness.fullstack.launchers",
+                                "truth-bridge",
+                      "--mavlink", f"tcp:127.0.0.1:{mav_port}", "--node", "7",
+                      "--home", "10,20", "--swarm", "b", "--zenoh", endpoint])
+        )  # fmt: skip
+        sup.wait_until(lambda: len(poses) >= 10, 60, "10 truth poses from the bridge")
     pose = poses[-1]
     # the built-in vehicle already reports the arena frame; the bridge adds its --home offset
     assert (pose.north_m, pose.east_m) == pytest.approx((11.0, 22.0), abs=0.05)

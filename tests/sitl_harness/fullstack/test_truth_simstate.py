@@ -11,12 +11,11 @@ import math
 import sys
 
 import pytest
-import zenoh
 
 from sitl_harness.fullstack.launchers import M_PER_DEG_LAT, lat_lon_to_ne, ne_to_lat_lon
 from sitl_harness.fullstack.processes import ChildSpec, Supervisor
 from sitl_harness.fullstack.run import free_ports
-from sitl_harness.truth import TruthPose, truth_key
+from sitl_harness.truth import TruthPose
 from tests.sitl_harness.fullstack import simstate_sitl as sitl
 
 
@@ -33,39 +32,27 @@ def test_lat_lon_to_ne_inverts_ne_to_lat_lon_to_the_degE7_resolution(origin):
 
 def _bridge_poses(tmp_path, simstate: bool) -> tuple[list[TruthPose], str]:
     mav_port, zenoh_port = free_ports(2)
-    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
-    router = zenoh.open(conf)
-    poses: list[TruthPose] = []
-    sub = router.declare_subscriber(
-        truth_key("t", "7"), lambda s: poses.append(TruthPose.decode(s.payload.to_bytes()))
-    )
     python, home = sys.executable, "10,20"
     flag = ["--simstate"] if simstate else []
-    try:
-        with Supervisor(tmp_path / "logs") as sup:
-            fake = sup.start(ChildSpec("sitl", [
-                python, "-m", "tests.sitl_harness.fullstack.simstate_sitl", str(mav_port), home,
-                *flag,
-            ]))  # fmt: skip
-            sup.wait_for_log(fake, "listening", 60)
-            bridge = sup.start(ChildSpec("bridge", [
-                python, "-m", "sitl_harness.fullstack.launchers", "truth-bridge",
-                "--mavlink", f"tcp:127.0.0.1:{mav_port}", "--node", "7", "--home", home,
-                "--swarm", "t", "--zenoh", endpoint,
-                "--origin", ",".join(repr(v) for v in sitl.ORIGIN),
-            ]))  # fmt: skip
-            expect = "the simulator's own state" if simstate else "truth falls back"
-            sup.wait_for_log(bridge, expect, 60)
-            sup.wait_until(lambda: len(poses) >= 10, 60, "10 truth poses from the bridge")
-            log = bridge.log_path.read_text()
-    finally:
-        sub.undeclare()
-        router.close()
-    return poses, log
+    with (
+        sitl.truth_router(zenoh_port, "t", "7") as (endpoint, poses),
+        Supervisor(tmp_path / "logs") as sup,
+    ):
+        fake = sup.start(ChildSpec("sitl", [
+            python, "-m", "tests.sitl_harness.fullstack.simstate_sitl", str(mav_port), home,
+            *flag,
+        ]))  # fmt: skip
+        sup.wait_for_log(fake, "listening", 60)
+        bridge = sup.start(ChildSpec("bridge", [
+            python, "-m", "sitl_harness.fullstack.launchers", "truth-bridge",
+            "--mavlink", f"tcp:127.0.0.1:{mav_port}", "--node", "7", "--home", home,
+            "--swarm", "t", "--zenoh", endpoint,
+            "--origin", ",".join(repr(v) for v in sitl.ORIGIN),
+        ]))  # fmt: skip
+        expect = "the simulator's own state" if simstate else "truth falls back"
+        sup.wait_for_log(bridge, expect, 60)
+        sup.wait_until(lambda: len(poses) >= 10, 60, "10 truth poses from the bridge")
+        return list(poses), bridge.log_path.read_text()
 
 
 def test_the_bridge_takes_simstate_for_position_and_yaw_when_it_arrives(tmp_path):
