@@ -3,7 +3,7 @@
 Each variant is a name and overrides of the cell (`sim`, `channel`, `brain` tables as in a
 campaign file, plus `decider`: "brain" (default) or "oracle", and `team_size`, `arena_side_m`,
 `diameter_m`). For each: the share of runs that collided, collisions per flight hour with an
-exact 95% Poisson interval, mean flight time and the mean bearing RMSE of the estimates.
+exact 95% Poisson interval (`report.collision_rate`), mean flight time and the mean bearing RMSE of the estimates.
 
 Usage (the issue's set-up: config 11, 3 MAVs, 120 s, seeds 101-140, start yaws 0, 1, 2 rad):
   .venv/bin/python scripts/avoidance_table.py --preset dynamics
@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from sitl_harness.batch.report import collision_rate
 from sitl_harness.batch.simulator import Cell, SimParams, simulate
 from sitl_harness.channel import ChannelParams
 
@@ -38,15 +39,6 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         for dyn in ("paper", "ardupilot")
     },
 }
-
-
-def poisson_interval(k: int, exposure_h: float) -> tuple[float, float]:
-    """Exact (Garwood) 95% interval of a Poisson rate with k events over `exposure_h`."""
-    from scipy.stats import chi2
-
-    lo = 0.0 if k == 0 else chi2.ppf(0.025, 2 * k) / 2
-    hi = chi2.ppf(0.975, 2 * k + 2) / 2
-    return lo / exposure_h, hi / exposure_h
 
 
 def run_variant(base: dict[str, Any], over: dict[str, Any], seeds: list[int]) -> dict[str, Any]:
@@ -67,15 +59,13 @@ def run_variant(base: dict[str, Any], over: dict[str, Any], seeds: list[int]) ->
         factory = OracleDecider
     t0 = time.perf_counter()
     runs = simulate(cell, seeds, decider_factory=factory)
-    hours = sum(m["flight_time_s"] for m in runs) / 3600.0
-    k = sum(1 for m in runs if m["collided"])
-    lo, hi = poisson_interval(k, hours)
+    rate = collision_rate([m["flight_time_s"] for m in runs], [m["collided"] for m in runs])
     bearing = [m["bearing_rmse_rad"] for m in runs if math.isfinite(m["bearing_rmse_rad"])]
     return {
         "runs": len(runs),
-        "collided_share": k / len(runs),
-        "collisions_per_hour": k / hours,
-        "collisions_per_hour_95": [lo, hi],
+        "collided_share": rate.collisions / len(runs),
+        "collisions_per_hour": rate.per_hour,
+        "collisions_per_hour_95": [rate.lo, rate.hi],
         "mean_flight_time_s": float(np.mean([m["flight_time_s"] for m in runs])),
         "bearing_rmse_rad": float(np.mean(bearing)) if bearing else float("nan"),
         "wall_s": time.perf_counter() - t0,

@@ -10,13 +10,20 @@ variant's comparison variant (the campaign's baseline, normally no avoidance) in
 (null for the baseline itself; z is null when both samples are constant, p then 0 if the
 means differ). Flight times are censored at the time limit, so z understates
 the difference when many runs reach it. Also: `arena_side_m`, `diameter_m`, `density` (eq. 15),
-`collided_share`, `convergence_time_s`, `compare_to`.
+`collided_share`, `convergence_time_s`, `compare_to`; and the collision rate: `collisions`
+(runs that collided: a run ends at its first collision), `flight_hours` (the cell's total flight
+time), `collisions_per_hour` and `collisions_per_hour_95` (the exact Poisson (Garwood) 95 %
+interval of that rate, `poisson_interval`), which unlike the censored mean flight time compares
+cells of any time limit.
 
 Figures (names follow the paper's): flight_time_bars.png (`fig:avoidanceresults_FT_bargraphs`),
 density.png (`fig:simulationdensityrelations`), noise_case_studies.png (`fig:noiseimprovements`),
 trajectories.png (`fig:behavior_circle`: two runs re-simulated from their stored seeds, which also
-checks that the stored result is reproduced); and sweep_NAME.png for every sweep of the campaign
-file (`sitl_harness.batch.sweep_plot`: each metric against the swept parameter, 95 % intervals).
+checks that the stored result is reproduced); team_size.png when the campaign flies more than two
+team sizes (collisions per flight hour and mean flight time against team size, a line per
+variant, a row per family of cells: see `team_size_lines`); and sweep_NAME.png for every sweep
+of the campaign file (`sitl_harness.batch.sweep_plot`: each metric against the swept parameter,
+95 % intervals).
 """
 
 from __future__ import annotations
@@ -24,13 +31,15 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sitl_harness.batch.store import ResultStore
-from sitl_harness.batch.sweep_plot import plot_sweeps
+from sitl_harness.batch.sweep_plot import mean_interval, plot_sweeps
 from sitl_harness.errors import ResultsError
 
 SUMMARY_FILE = "summary.json"
@@ -54,6 +63,37 @@ def z_test(a: list[float], b: list[float]) -> tuple[float | None, float | None]:
     return z, math.erfc(abs(z) / math.sqrt(2))
 
 
+def poisson_interval(k: int, exposure_h: float) -> tuple[float, float]:
+    """Exact (Garwood) 95 % interval of a Poisson rate with k events over `exposure_h` hours:
+    chi2(0.025; 2k) / 2 and chi2(0.975; 2k + 2) / 2 events, over the exposure."""
+    from scipy.stats import chi2
+
+    lo = 0.0 if k == 0 else chi2.ppf(0.025, 2 * k) / 2
+    hi = chi2.ppf(0.975, 2 * k + 2) / 2
+    return float(lo / exposure_h), float(hi / exposure_h)
+
+
+@dataclass(frozen=True)
+class CollisionRate:
+    """Collisions per flight hour of a set of runs, with its exact 95 % interval."""
+
+    collisions: int
+    flight_hours: float
+    per_hour: float | None  #: None when the runs flew no time at all
+    lo: float | None
+    hi: float | None
+
+
+def collision_rate(flight_times_s: Sequence[float], collided: Sequence[bool]) -> CollisionRate:
+    """Collisions (runs that collided) over the total flight time of the runs, in hours."""
+    k = int(sum(bool(c) for c in collided))
+    hours = float(sum(flight_times_s)) / 3600.0
+    if hours <= 0:
+        return CollisionRate(k, hours, None, None, None)
+    lo, hi = poisson_interval(k, hours)
+    return CollisionRate(k, hours, k / hours, lo, hi)
+
+
 def summarise(rows: list[dict[str, Any]], compare: dict[str, str | None]) -> list[dict[str, Any]]:
     """Group run rows by (variant, config, team size) into summary rows (see the module doc)."""
     cells: dict[tuple[str, int, int], list[dict[str, Any]]] = defaultdict(list)
@@ -68,6 +108,7 @@ def summarise(rows: list[dict[str, Any]], compare: dict[str, str | None]) -> lis
         if base is not None and (base, config, team) in cells:
             z, p = z_test(ft, [r["flight_time_s"] for r in cells[(base, config, team)]])
         n = len(runs)
+        rate = collision_rate(ft, [r["collided"] for r in runs])
         ci = 1.96 * float(np.std(ft, ddof=1)) / math.sqrt(n) if n > 1 else None
         out.append(
             {
@@ -91,6 +132,10 @@ def summarise(rows: list[dict[str, Any]], compare: dict[str, str | None]) -> lis
                 "density": runs[0]["density"],
                 "collided_share": len(collided) / n,
                 "convergence_time_s": _mean([r["convergence_time_s"] for r in runs]),
+                "collisions": rate.collisions,
+                "flight_hours": rate.flight_hours,
+                "collisions_per_hour": rate.per_hour,
+                "collisions_per_hour_95": (None if rate.lo is None else [rate.lo, rate.hi]),
             }
         )
     return out
@@ -98,6 +143,14 @@ def summarise(rows: list[dict[str, Any]], compare: dict[str, str | None]) -> lis
 
 def _f(v: float | None, fmt: str) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+
+def _rate(s: dict[str, Any]) -> str:
+    """`rate (lo-hi)` of a summary row, 3 significant digits."""
+    if s.get("collisions_per_hour") is None:
+        return "-"
+    lo, hi = s["collisions_per_hour_95"]
+    return f"{s['collisions_per_hour']:.3g} ({lo:.3g}-{hi:.3g})"
 
 
 def tables(summary: list[dict[str, Any]]) -> str:
@@ -110,6 +163,7 @@ def tables(summary: list[dict[str, Any]]) -> str:
     head = (
         f"{'variant':<{w}}{'runs':>5}{'flight time s':>20}{'collided':>9}{'coverage':>9}"
         f"{'range m':>9}{'bear rad':>9}{'border':>7}{'z':>8}{'p':>9}"
+        f"{'collisions / h (95 %)':>24}"
     )
     for (config, team), rows in sorted(groups.items()):
         r0 = rows[0]
@@ -124,7 +178,7 @@ def tables(summary: list[dict[str, Any]]) -> str:
                 f"{s['variant']:<{w}}{s['runs']:>5}{ft:>20}{s['collided_share']:>9.2f}"
                 f"{_f(s['coverage'], '.3f'):>9}{_f(s['range_rmse_m'], '.2f'):>9}"
                 f"{_f(s['bearing_rmse_rad'], '.2f'):>9}{_f(s['border_collision_share'], '.2f'):>7}"
-                f"{_f(s['z'], '.2f'):>8}{_f(s['p'], '.1e'):>9}"
+                f"{_f(s['z'], '.2f'):>8}{_f(s['p'], '.1e'):>9}{_rate(s):>24}"
             )
         lines.append("")
     return "\n".join(lines)
@@ -177,7 +231,7 @@ def _comparisons(spec: dict[str, Any] | None, variants: set[str]) -> dict[str, s
 def write_figures(
     out: Path, rows: list[dict[str, Any]], summary: list[dict[str, Any]]
 ) -> list[Path]:
-    """The four PNG figures; returns their paths (a figure with nothing to show is skipped)."""
+    """The PNG figures; returns their paths (a figure with nothing to show is skipped)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -186,6 +240,7 @@ def write_figures(
         _density(out, summary),
         _noise_case_studies(out, summary),
         _trajectories(out, rows, summary),
+        _team_size(out, rows),
     ]
     return [p for p in paths if p is not None]
 
@@ -330,6 +385,117 @@ def _trajectories(
         ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     path = out / "trajectories.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@dataclass(frozen=True)
+class TeamLine:
+    """One variant of one family of cells against team size: collisions per flight hour (exact
+    Poisson 95 % interval) and mean flight time (normal 95 % interval), runs pooled per size."""
+
+    family: str
+    variant: str
+    team_sizes: tuple[int, ...]
+    runs: tuple[int, ...]
+    per_hour: tuple[float, ...]  #: NaN where the runs flew no time
+    per_hour_lo: tuple[float, ...]
+    per_hour_hi: tuple[float, ...]
+    flight_time_s: tuple[float, ...]
+    flight_time_lo: tuple[float, ...]  #: NaN with a single run
+    flight_time_hi: tuple[float, ...]
+
+
+def _families(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Cells that belong on one team-size axis: a configuration flown with more than two team
+    sizes is its own family; otherwise configurations of one MAV diameter and density are one
+    (teams.toml scales the arena with the team). Only families with more than two team sizes
+    are kept; if none has, but the campaign has, all runs are one family."""
+    sizes_of: dict[int, set[int]] = defaultdict(set)
+    for r in rows:
+        sizes_of[r["config"]].add(r["team_size"])
+    fam: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        if len(sizes_of[r["config"]]) > 2:
+            key = f"config {r['config']}"
+        else:
+            key = f"{r['diameter_m']:g} m MAVs, density {r['density']:.3g}"
+        fam[key].append(r)
+    keep = {k: v for k, v in fam.items() if len({r["team_size"] for r in v}) > 2}
+    if not keep and len({r["team_size"] for r in rows}) > 2:
+        keep = {"all configurations": rows}
+    return keep
+
+
+def team_size_lines(rows: list[dict[str, Any]]) -> list[TeamLine]:
+    """The lines of team_size.png (empty when no family has more than two team sizes)."""
+    nan = math.nan
+    lines = []
+    for family, fam_rows in sorted(_families(rows).items()):
+        for variant in dict.fromkeys(r["variant"] for r in fam_rows):
+            by_team: dict[int, list[dict[str, Any]]] = defaultdict(list)
+            for r in fam_rows:
+                if r["variant"] == variant:
+                    by_team[r["team_size"]].append(r)
+            teams = sorted(by_team)
+            rates = [
+                collision_rate([r["flight_time_s"] for r in by_team[t]],
+                               [r["collided"] for r in by_team[t]])
+                for t in teams
+            ]  # fmt: skip
+            ft = [mean_interval([r["flight_time_s"] for r in by_team[t]], False) for t in teams]
+            lines.append(
+                TeamLine(
+                    family=family,
+                    variant=variant,
+                    team_sizes=tuple(teams),
+                    runs=tuple(len(by_team[t]) for t in teams),
+                    per_hour=tuple(nan if c.per_hour is None else c.per_hour for c in rates),
+                    per_hour_lo=tuple(nan if c.lo is None else c.lo for c in rates),
+                    per_hour_hi=tuple(nan if c.hi is None else c.hi for c in rates),
+                    flight_time_s=tuple(m for m, _, _ in ft),
+                    flight_time_lo=tuple(lo for _, lo, _ in ft),
+                    flight_time_hi=tuple(hi for _, _, hi in ft),
+                )
+            )
+    return lines
+
+
+def _team_size(out: Path, rows: list[dict[str, Any]]) -> Path | None:
+    """team_size.png: a row per family, columns collisions per flight hour and mean flight time
+    against team size, a line per variant (offset a little sideways so intervals stay apart)."""
+    import matplotlib.pyplot as plt
+
+    lines = team_size_lines(rows)
+    if not lines:
+        return None
+    families = list(dict.fromkeys(ln.family for ln in lines))
+    fig, axes = plt.subplots(len(families), 2, figsize=(11, 3.8 * len(families)), squeeze=False)
+    for ax_rate, ax_ft, family in zip(axes[:, 0], axes[:, 1], families, strict=True):
+        fam = [ln for ln in lines if ln.family == family]
+        for k, ln in enumerate(fam):
+            x = np.array(ln.team_sizes, float) + 0.08 * (k - (len(fam) - 1) / 2)
+            for ax, y, lo, hi in (
+                (ax_rate, ln.per_hour, ln.per_hour_lo, ln.per_hour_hi),
+                (ax_ft, ln.flight_time_s, ln.flight_time_lo, ln.flight_time_hi),
+            ):
+                y_a = np.array(y)
+                err = np.nan_to_num(np.array([y_a - np.array(lo), np.array(hi) - y_a]))
+                ax.errorbar(x, y_a, yerr=err, marker="o", capsize=3, label=ln.variant)
+        for ax, label in ((ax_rate, "collisions per flight hour"), (ax_ft, "mean flight time [s]")):
+            ax.set_xlabel("team size [MAVs]")
+            ax.set_ylabel(label)
+            ax.set_xticks(sorted({t for ln in fam for t in ln.team_sizes}))
+            ax.set_title(family, fontsize=9)
+            ax.grid(alpha=0.3)
+        ax_rate.set_ylim(bottom=0)
+        ax_rate.legend(fontsize=7)
+    fig.suptitle(
+        "Against team size (95 % intervals: exact Poisson for the rate, normal for the mean)"
+    )
+    fig.tight_layout()
+    path = out / "team_size.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
