@@ -3,7 +3,8 @@
 Each variant is a name and overrides of the cell (`sim`, `channel`, `brain` tables as in a
 campaign file, plus `decider`: "brain" (default) or "oracle", and `team_size`, `arena_side_m`,
 `diameter_m`). For each: the share of runs that collided, collisions per flight hour with an
-exact 95% Poisson interval (`report.collision_rate`), mean flight time and the mean bearing RMSE of the estimates.
+exact 95% Poisson interval (`sitl_harness.batch.report.collision_rate`, as in `campaign report`),
+mean flight time and the mean bearing RMSE of the estimates.
 
 Usage (the issue's set-up: config 11, 3 MAVs, 120 s, seeds 101-140, start yaws 0, 1, 2 rad):
   .venv/bin/python scripts/avoidance_table.py --preset dynamics

@@ -145,12 +145,17 @@ def _f(v: float | None, fmt: str) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
 
+def _g3(v: float) -> str:
+    """3 significant digits, without an exponent from 100 up (1060, not 1.06e+03)."""
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+
+
 def _rate(s: dict[str, Any]) -> str:
-    """`rate (lo-hi)` of a summary row, 3 significant digits."""
+    """`rate (lo-hi)` of a summary row."""
     if s.get("collisions_per_hour") is None:
         return "-"
     lo, hi = s["collisions_per_hour_95"]
-    return f"{s['collisions_per_hour']:.3g} ({lo:.3g}-{hi:.3g})"
+    return f"{_g3(s['collisions_per_hour'])} ({_g3(lo)}-{_g3(hi)})"
 
 
 def tables(summary: list[dict[str, Any]]) -> str:

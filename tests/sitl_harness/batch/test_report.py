@@ -38,6 +38,10 @@ avoidance = false
 """
 
 
+def _g3(v: float) -> str:  # the table's number format
+    return f"{v:.0f}" if v >= 100 else f"{v:.3g}"
+
+
 def _poisson_cdf(k: int, mu: float) -> float:
     return sum(math.exp(-mu) * mu**i / math.factorial(i) for i in range(k + 1))
 
@@ -114,7 +118,7 @@ def test_report_of_a_tiny_team_campaign_has_the_rate_column_and_the_team_size_fi
         assert s["collisions_per_hour"] == pytest.approx(k / hours)
         lo, hi = poisson_interval(k, hours)
         assert s["collisions_per_hour_95"] == pytest.approx([lo, hi])
-        assert f"{k / hours:.3g} ({lo:.3g}-{hi:.3g})" in text
+        assert f"{_g3(k / hours)} ({_g3(lo)}-{_g3(hi)})" in text
     lines = team_size_lines(rows)
     assert {(ln.family, ln.variant) for ln in lines} == {
         ("config 1", "avoidance"),
