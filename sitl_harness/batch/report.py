@@ -236,18 +236,23 @@ def _comparisons(spec: dict[str, Any] | None, variants: set[str]) -> dict[str, s
 def write_figures(
     out: Path, rows: list[dict[str, Any]], summary: list[dict[str, Any]]
 ) -> list[Path]:
-    """The PNG figures; returns their paths (a figure with nothing to show is skipped)."""
+    """The PNG figures; returns their paths. A figure with nothing to show is skipped, and a
+    file of its name left by an earlier report of the same directory (a campaign since run
+    with more variants) is removed, so every PNG there is of the current results."""
     import matplotlib
 
     matplotlib.use("Agg")
-    paths = [
-        _flight_time_bars(out, summary),
-        _density(out, summary),
-        _noise_case_studies(out, summary),
-        _trajectories(out, rows, summary),
-        _team_size(out, rows),
-    ]
-    return [p for p in paths if p is not None]
+    paths = {
+        "flight_time_bars": _flight_time_bars(out, summary),
+        "density": _density(out, summary),
+        "noise_case_studies": _noise_case_studies(out, summary),
+        "trajectories": _trajectories(out, rows, summary),
+        "team_size": _team_size(out, rows),
+    }
+    for name, path in paths.items():
+        if path is None:
+            (out / f"{name}.png").unlink(missing_ok=True)
+    return [p for p in paths.values() if p is not None]
 
 
 def _main_variants(summary: list[dict[str, Any]]) -> list[str]:

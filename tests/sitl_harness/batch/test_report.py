@@ -126,3 +126,7 @@ def test_report_of_a_tiny_team_campaign_has_the_rate_column_and_the_team_size_fi
     }
     assert all(ln.team_sizes == (2, 3, 4) and ln.runs == (3, 3, 3) for ln in lines)
     assert (out / "team_size.png").stat().st_size > 10_000
+    # a figure with nothing to show leaves no stale file of an earlier report behind
+    (out / "noise_case_studies.png").write_bytes(b"stale")
+    write_report(out, quiet=True)
+    assert not (out / "noise_case_studies.png").exists()
