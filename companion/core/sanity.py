@@ -4,7 +4,8 @@ A NaN, an infinity, a speed or height no multicopter has, a sample older than th
 RSSI or a range no radio measures, is refused before the Brain sees it, and the reason is
 returned for counting. The checks are pure numpy on any leading batch shape (one code per
 element, 0 = plausible), with scalar helpers for the daemon (`own_state_problem`,
-`message_problem`, `measurement_problem`).
+`message_problem`, `measurement_problem`) that run the same checks on Python floats: one
+sample at a time, numpy's per-call overhead (a hundred calls, ~0.1 ms) would dominate.
 """
 
 from __future__ import annotations
@@ -152,28 +153,73 @@ def measurement_codes(
     return _first_failure(checks, shape)
 
 
+def _as_float(value: float | None) -> float:
+    """A field as a float; None (a backend that has no value for it) counts as NaN."""
+    return math.nan if value is None else float(value)
+
+
 def own_state_problem(
     own: OwnState, last_t_s: float | None = None, limits: SanityLimits = SanityLimits()
 ) -> str | None:
-    """Why one own-state sample is refused (a REASONS name), or None when it is plausible."""
-    code = own_state_codes(
-        own.vx_body_mps, own.vy_body_mps, own.yaw_rad, own.height_m, own.north_m, own.east_m,
-        own.t_s, -math.inf if last_t_s is None else last_t_s, limits,
-    )  # fmt: skip
-    return None if code == 0 else REASONS[int(code)]
+    """Why one own-state sample is refused (a REASONS name), or None when it is plausible.
+
+    The daemon's per-sample check: the same tests as `own_state_codes`, in the same order, on
+    Python floats (a few hundred nanoseconds instead of a hundred numpy calls); tests check the
+    two agree element for element.
+    """
+    vx, vy = _as_float(own.vx_body_mps), _as_float(own.vy_body_mps)
+    yaw, h, t = _as_float(own.yaw_rad), _as_float(own.height_m), _as_float(own.t_s)
+    n, e = _as_float(own.north_m), _as_float(own.east_m)
+    isfinite = math.isfinite
+    if not (isfinite(vx) and isfinite(vy) and isfinite(yaw) and isfinite(h)):
+        return "not_finite"
+    if not (isfinite(n) and isfinite(e) and isfinite(t)):
+        return "not_finite"
+    if math.hypot(vx, vy) > limits.max_speed_mps:
+        return "speed"
+    if h < limits.min_height_m or h > limits.max_height_m:
+        return "height"
+    if abs(yaw) > limits.max_abs_yaw_rad:
+        return "yaw"
+    if max(abs(n), abs(e)) > limits.max_abs_position_m:
+        return "position"
+    if last_t_s is not None and t < last_t_s:
+        return "time_backwards"
+    return None
 
 
 def message_problem(msg: NeighbourMessage, limits: SanityLimits = SanityLimits()) -> str | None:
-    """Why one decoded neighbour message is refused (a REASONS name), or None."""
-    code = message_codes(msg.vx_body_mps, msg.vy_body_mps, msg.yaw_rad, msg.height_m, limits)
-    return None if code == 0 else REASONS[int(code)]
+    """Why one decoded neighbour message is refused (a REASONS name), or None.
+
+    `message_codes` on Python floats, for the daemon's per-frame admission (tests check they
+    agree).
+    """
+    vx, vy = _as_float(msg.vx_body_mps), _as_float(msg.vy_body_mps)
+    yaw, h = _as_float(msg.yaw_rad), _as_float(msg.height_m)
+    isfinite = math.isfinite
+    if not (isfinite(vx) and isfinite(vy) and isfinite(yaw) and isfinite(h)):
+        return "not_finite"
+    if math.hypot(vx, vy) > limits.max_speed_mps:
+        return "speed"
+    if h < limits.min_height_m or h > limits.max_height_m:
+        return "height"
+    if abs(yaw) > limits.max_abs_yaw_rad:
+        return "yaw"
+    return None
 
 
 def measurement_problem(
     rssi_dbm: float | None, range_m: float | None, limits: SanityLimits = SanityLimits()
 ) -> str | None:
-    """Why one reception's RSSI / range is refused (a REASONS name), or None (None = absent)."""
-    code = measurement_codes(
-        math.nan if rssi_dbm is None else rssi_dbm, math.nan if range_m is None else range_m, limits
-    )
-    return None if code == 0 else REASONS[int(code)]
+    """Why one reception's RSSI / range is refused (a REASONS name), or None (None = absent).
+
+    `measurement_codes` on Python floats (NaN and None: not measured, plausible).
+    """
+    rssi, rng = _as_float(rssi_dbm), _as_float(range_m)
+    if math.isinf(rssi) or math.isinf(rng):
+        return "not_finite"
+    if rssi < limits.min_rssi_dbm or rssi > limits.max_rssi_dbm:
+        return "rssi"
+    if rng < 0 or rng > limits.max_range_m:
+        return "range"
+    return None
