@@ -769,9 +769,20 @@ def _estimate_record(n: NeighbourDiagnostics) -> dict[str, Any]:
         "vx_rel_mps": n.rel_vel_body_mps[0],
         "vy_rel_mps": n.rel_vel_body_mps[1],
         "last_rx_s": n.last_rx_s,
-        "state": np.round(n.x, 6),  # micro-units: plenty for a log, and half the JSON work
-        "covariance": np.round(n.P, 6),
+        **_filter_fields(n.x, n.P),
     }
+
+
+def _filter_fields(x: np.ndarray, P: np.ndarray) -> dict[str, Any]:
+    """The filter's state, its variances and the position block's covariance, in micro-units.
+
+    Not the whole 10 x 10 covariance: 21 numbers instead of 110 make the record five times
+    cheaper to encode (float to JSON text is most of a record's cost), and the diagonal plus
+    `cov_xy` is what an evaluation reads (each state's 1-sigma, the position error ellipse).
+    Rounded to 1e-6: plenty for a log, and shorter text.
+    """
+    v = np.round(np.concatenate((x, P.diagonal(), P[0, 1:2])), 6).tolist()
+    return {"state": v[:10], "variance": v[10:20], "cov_xy": v[20]}
 
 
 def _default_autopilot(cfg: CompanionConfig) -> Autopilot:

@@ -1,11 +1,12 @@
 """The daemon's flight log: MCAP with JSON messages and JSON schemas (opens in Foxglove).
 
-Topics: /own_state, /reception, /reject, /estimate (state + covariance per neighbour), /command
-(with the rule that chose it), /event (link and radio events, start/stop). Chunks are closed and
-flushed to the OS at least every `flush_interval_s`, so a SIGKILL loses at most that much; the
-in-progress file (no summary yet) reads back with `read_flightlog`, which stops cleanly at a
-truncated tail. Times: each record carries the daemon's monotonic `t_s`; the MCAP log time is
-wall-clock nanoseconds derived from it with one offset taken when the log opens.
+Topics: /own_state, /reception, /reject, /estimate (per neighbour: the filter's state, its
+variances and the position covariance), /command (with the rule that chose it), /event (link
+and radio events, start/stop). Chunks are closed and flushed to the OS at least every
+`flush_interval_s`, so a SIGKILL loses at most that much; the in-progress file (no summary yet)
+reads back with `read_flightlog`, which stops cleanly at a truncated tail. Times: each record
+carries the daemon's monotonic `t_s`; the MCAP log time is wall-clock nanoseconds derived from it
+with one offset taken when the log opens.
 
 A flood of bad frames must not fill the disk: `RejectRecorder` writes the first N /reject
 records per (reason, why) each second in full and sums the rest in one summary record per
@@ -119,10 +120,11 @@ TOPICS: dict[str, dict] = {
             "vx_rel_mps": _NUM,
             "vy_rel_mps": _NUM,
             "last_rx_s": _NUM,
-            "state": {"type": "array", "items": _NUM},
-            "covariance": {"type": "array", "items": {"type": "array", "items": _NUM}},
+            "state": {"type": "array", "items": _NUM},  # the filter's 10 states (eq. 4)
+            "variance": {"type": "array", "items": _NUM},  # the covariance's diagonal
+            "cov_xy": _NUM,  # with variance[0:2]: the relative position's 2 x 2 block (m^2)
         },
-        ["t_s", "sender_id", "x_m", "y_m", "state", "covariance"],
+        ["t_s", "sender_id", "x_m", "y_m", "state", "variance", "cov_xy"],
     ),
     "/command": _schema(
         "swarmlink.Command",
@@ -180,6 +182,10 @@ def _tolist(value: Any) -> Any:
     if hasattr(value, "tolist"):
         return value.tolist()
     raise TypeError(f"cannot log a {type(value).__name__}")
+
+
+#: one encoder for every record (json.dumps with options builds a new one per call)
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_tolist).encode
 
 
 class FlightLog:
@@ -246,7 +252,7 @@ class FlightLog:
         channel_id = self._channel(topic)
         body = {"t_s": t_s, **record}
         try:  # fast path: finite numbers; numpy arrays through .tolist()
-            text = json.dumps(body, separators=(",", ":"), allow_nan=False, default=_tolist)
+            text = _ENCODE(body)
         except ValueError:  # a NaN or infinity somewhere: written as null
             text = json.dumps(_clean(body), separators=(",", ":"))
         data = text.encode()

@@ -93,7 +93,10 @@ async def test_two_daemons_estimate_each_other(tmp_path: Path, procs: Procs):  #
         assert not d.stats.rejected
         est = [r.data for r in read_flightlog(logs[me], {"/estimate"})]
         assert est and {e["sender_id"] for e in est} == {other}
-        assert all(np.asarray(e["covariance"]).shape == (10, 10) for e in est)
+        assert all(len(e["state"]) == len(e["variance"]) == 10 for e in est)
+        # a covariance: positive variances, a position block with |corr| <= 1
+        assert all(min(e["variance"]) > 0 for e in est)
+        assert all(e["cov_xy"] ** 2 <= e["variance"][0] * e["variance"][1] for e in est)
         errs = _errors(tracks[me], tracks[other], est)
         t_end = errs[-1][0]
         late = [err for t, err in errs if t > t_end - 5.0]

@@ -10,9 +10,12 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from companion.core.brain import NeighbourDiagnostics
+from companion.daemon import _estimate_record
 from companion.flightlog import TOPICS, FlightLog, FlightLogError, read_flightlog
 from sitl_harness.fullstack.processes import supervised_popen
 
@@ -89,7 +92,8 @@ def _fill(log: FlightLog, n: int) -> None:
                 "range_m": 1.1,
                 "bearing_rad": -0.46,
                 "state": [1.0, -0.5] + [0.0] * 8,
-                "covariance": [[float(r == c) for c in range(10)] for r in range(10)],
+                "variance": [1.0] * 10,
+                "cov_xy": 0.0,
             },
         )
         log.write(
@@ -142,6 +146,26 @@ def test_round_trip_with_mcap_reader_and_schemas(tmp_path):
     assert records[1].data["range_m"] is None
     # log times are wall-clock ns, spaced like the daemon's monotonic stamps
     assert records[4].log_time_ns - records[0].log_time_ns == pytest.approx(1e8, abs=1e3)
+
+
+def test_the_daemons_estimate_record_keeps_the_variances_and_the_position_block(tmp_path):
+    """What the daemon writes per neighbour conforms to the schema and reads back to 1e-6."""
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(10, 10))
+    P, x = a @ a.T + np.eye(10), rng.normal(size=10) * 3.0
+    P[5, 5] = np.nan  # a filter gone bad before its reset: logged as null, not refused
+    n = NeighbourDiagnostics(4, 0, x, P, (1.0, 2.0), (0.1, 0.0), 2.24, 1.1, 0.3, 9.5)
+    path = tmp_path / "e.mcap"
+    with FlightLog(path, clock_t_s=0.0) as log:
+        log.write("/estimate", 1.0, _estimate_record(n))
+    (rec,) = list(read_flightlog(path))
+    assert _conforms(rec.data, TOPICS["/estimate"])
+    assert rec.data["sender_id"] == 4 and rec.data["x_m"] == 1.0 and rec.data["range_m"] == 2.24
+    np.testing.assert_allclose(rec.data["state"], x, rtol=0, atol=5e-7)
+    variance = np.array([np.nan if v is None else v for v in rec.data["variance"]])
+    np.testing.assert_allclose(variance, P.diagonal(), rtol=0, atol=5e-7)
+    assert rec.data["variance"][5] is None
+    assert abs(rec.data["cov_xy"] - P[0, 1]) <= 5e-7
 
 
 def test_non_finite_values_become_null_and_unknown_topic_is_refused(tmp_path):

@@ -84,7 +84,7 @@ def test_flight_log_tail_reads_a_growing_log_once(tmp_path):
                   "ve_mps": 0.0, "yaw_rad": 0.0, "rule": "M2" if k % 2 else "NONE"})  # fmt: skip
         log.write("/estimate", 0.1 * k, {"sender_id": 2, "x_m": 1.0, "y_m": 1.0 + k,
                   "range_m": 2.0 + k, "bearing_rad": 0.5, "state": [0.0] * 10,
-                  "covariance": [[0.0] * 10] * 10})  # fmt: skip
+                  "variance": [0.0] * 10, "cov_xy": 0.0})  # fmt: skip
         if k % 10 == 9:
             seen += tail.poll({"/command"})  # nothing new until a chunk is flushed
             log.flush(0.1 * k)
