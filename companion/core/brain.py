@@ -636,7 +636,12 @@ class BrainDiagnostics:
 
 
 class Brain:
-    """One drone's Brain: sender ids mapped to slots of a `BatchBrain` kernel of batch shape ()."""
+    """One drone's Brain: sender ids mapped to slots of a `BatchBrain` kernel of batch shape ().
+
+    The Brain owns the arrays of `state`: on the compiled path a step updates them in place
+    (no per-step copy of every filter). To start another Brain from this one's state, give it
+    a copy (`BrainState(*(None if a is None else a.copy() for a in brain.state))`).
+    """
 
     def __init__(self, params: BrainParams, own_id: int) -> None:
         self.params = params
@@ -696,14 +701,21 @@ class Brain:
 
         n_acc = n_gated = n_reset = 0
         created: list[int] = []
+        glue = _compiled_glue(p)
         for rd in rounds:
-            state, ing = ingest(p, state, own_a, _reception_arrays(rd, p.n_slots))
-            n_acc += int(ing["accepted"].sum())
-            n_ignored += int(ing["ignored"].sum())
-            n_gated += int(ing["n_gated"].sum())
-            n_reset += int(ing["reset"].sum())
-            by_slot = {s: i for i, s in self._slot_of.items()}
-            created += [by_slot[s] for s in np.flatnonzero(ing["created"])]
+            rx_a = _reception_arrays(rd, p.n_slots)
+            if glue is not None:  # this Brain owns its arrays: the kernel updates them in place
+                state, ing = glue.ingest(p, state, own_a, rx_a, inplace=True)
+            else:
+                state, ing = ingest(p, state, own_a, rx_a)
+            count = np.count_nonzero  # a single Brain's few slots: C counts, not ndarray.sum
+            n_acc += count(ing["accepted"])
+            n_ignored += count(ing["ignored"])
+            n_gated += sum(ing["n_gated"].tolist())
+            n_reset += count(ing["reset"])
+            if count(ing["created"]):
+                by_slot = {s: i for i, s in self._slot_of.items()}
+                created += [by_slot[s] for s in np.flatnonzero(ing["created"])]
         # a sender whose first message was dropped holds no slot
         active = state.active.tolist()
         for sid in [i for i, s in self._slot_of.items() if not active[s]]:
@@ -748,6 +760,15 @@ class Brain:
             n_reset=n_reset,
         )
         return VelocityCommand(float(cmd[0]), float(cmd[1]), rule_e), diag
+
+
+def _compiled_glue(params: BrainParams):
+    """The compiled glue module when it serves these params right now, else None."""
+    if not compiled.enabled():
+        return None
+    from companion.core.compiled import brain_glue
+
+    return brain_glue if brain_glue.supported(params) else None
 
 
 _OWN_FIELDS = ("vx_body_mps", "vy_body_mps", "yaw_rad", "height_m", "north_m", "east_m")

@@ -29,18 +29,30 @@ class _Consts(NamedTuple):
 _CONSTS: dict[int, tuple[object, _Consts]] = {}
 
 
+_SUPPORTED: dict[int, tuple[object, bool]] = {}
+
+
 def supported(params) -> bool:
-    """Do the kernels implement these models? (Exact types: a subclass may change the maths.)"""
+    """Do the kernels implement these models? (Exact types: a subclass may change the maths.)
+
+    Asked at every step: the answer is kept per (frozen) BrainParams object."""
+    hit = _SUPPORTED.get(id(params))
+    if hit is not None and hit[0] is params:
+        return hit[1]
     from companion.core.models import OwnStateModel, ProcessModel, RssiModel, UwbRangeModel
 
     m = params.models
-    return (
+    answer = (
         type(m.own) is OwnStateModel
         and type(m.rssi) is RssiModel
         and type(m.uwb) is UwbRangeModel
         and type(m.process) is ProcessModel
         and not params.yaw_rate_model  # the turning prediction runs on numpy only
     )
+    if len(_SUPPORTED) > 64:
+        _SUPPORTED.clear()
+    _SUPPORTED[id(params)] = (params, answer)
+    return answer
 
 
 def _consts(params) -> _Consts:
@@ -123,23 +135,42 @@ _NO_HP = np.empty((0, 1, 10, 10))
 _NO_HLL = np.empty((0, 1))
 
 
-def ingest(params, state, own, rx):
-    """`brain.ingest` on the kernels (see there): the new state and the per-slot info."""
+def _owned(a, shape: tuple[int, ...], dtype, inplace: bool) -> NDArray:
+    """A state array as the kernel's flat `shape`: itself (a view) when the caller lets the
+    kernel update it in place and it can be, else a copy."""
+    if (
+        inplace
+        and type(a) is np.ndarray
+        and a.dtype == dtype
+        and a.flags.c_contiguous
+        and a.flags.writeable
+    ):
+        return a.reshape(shape)
+    return np.array(a, dtype=dtype).reshape(shape)
+
+
+def ingest(params, state, own, rx, inplace: bool = False):
+    """`brain.ingest` on the kernels (see there): the new state and the per-slot info.
+
+    `inplace=True` (a single `Brain`, which owns its state arrays) lets the kernel update the
+    state's arrays where they stand instead of copies: the same numbers (the kernel only writes
+    the rows it accepts), without copying every filter (at K = 8 and 10 slots, 64 kB) per call.
+    """
     c = _consts(params)
     shape = state.active.shape
     batch = shape[:-1]
     n = state.active.size
     K = params.hypotheses
-    x = state.x.reshape(n, 10).copy()
-    P = state.P.reshape(n, 10, 10).copy()
-    active = state.active.reshape(n).copy()
-    last_rx = state.last_rx_s.reshape(n).copy()
-    last_seq = state.last_seq.reshape(n).copy()
+    x = _owned(state.x, (n, 10), np.float64, inplace)
+    P = _owned(state.P, (n, 10, 10), np.float64, inplace)
+    active = _owned(state.active, (n,), np.bool_, inplace)
+    last_rx = _owned(state.last_rx_s, (n,), np.float64, inplace)
+    last_seq = _owned(state.last_seq, (n,), np.int64, inplace)
     direction = np.ascontiguousarray(state.direction_ne, dtype=float).reshape(-1, 2)
     if K > 1:
-        hx = state.hx.reshape(n, K, 10).copy()
-        hP = state.hP.reshape(n, K, 10, 10).copy()
-        hll = state.hll.reshape(n, K).copy()
+        hx = _owned(state.hx, (n, K, 10), np.float64, inplace)
+        hP = _owned(state.hP, (n, K, 10, 10), np.float64, inplace)
+        hll = _owned(state.hll, (n, K), np.float64, inplace)
     else:
         hx, hP, hll = _NO_H, _NO_HP, _NO_HLL
     flags = np.empty((4, n), dtype=bool)  # one allocation, four contiguous rows
@@ -195,7 +226,9 @@ def decide_step(params, state, t_s, own):
     rng = np.empty(n)
     axis = np.empty(n)
     alpha = np.empty(n)
-    direction = np.broadcast_to(np.asarray(state.direction_ne, dtype=float), (*batch, 2))
+    direction = np.asarray(state.direction_ne, dtype=float)
+    if direction.shape != (*batch, 2):
+        direction = np.broadcast_to(direction, (*batch, 2))
     o = _own(own, batch)
     bk.decide_paper(
         c.decide_pars, c.verts, c.inward, c.centre, c.sched, c.turn_c, c.turn_s, float(t_s),

@@ -77,6 +77,10 @@ def _encounter(seed: int, steps: int = 120, n_nb: int = 5):
     return out
 
 
+def _copy(state):
+    return type(state)(*(None if a is None else a.copy() for a in state))
+
+
 def _compare_states(a, b):
     for name, x, y in zip(a._fields, a, b, strict=True):
         if x is None:
@@ -97,7 +101,8 @@ def test_single_brain_compiled_equals_numpy(variant, seed):
     rules = set()
     n_ties = n_compared = 0
     for t, own, recs in _encounter(seed):
-        ref.state, ref._slot_of = fast.state, dict(fast._slot_of)  # the same step, same state
+        # the same step from the same state (a copy: a Brain updates its arrays in place)
+        ref.state, ref._slot_of = _copy(fast.state), dict(fast._slot_of)
         cmd, diag = fast.step(t, own, recs)
         with compiled.use_numpy():
             cmd_ref, diag_ref = ref.step(t, own, recs)
