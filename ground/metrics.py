@@ -251,7 +251,11 @@ def pair_metrics(
 
 
 def _rmse(err: NDArray[np.float64], mask: NDArray[np.bool_]) -> float:
-    return float(np.sqrt(np.mean(err[mask] ** 2))) if mask.any() else math.nan
+    """Root mean square of the masked errors (NaN when none). The mean is np.mean's own sum
+    (np.add.reduce, pairwise) over the count, the same float, without np.mean's Python layer
+    (called 7 times per run and pair: a campaign's hundreds of thousands)."""
+    e2 = err[mask] ** 2
+    return float(np.sqrt(np.add.reduce(e2, axis=None) / e2.size)) if e2.size else math.nan
 
 
 def rule_counts(rules: ArrayLike) -> dict[str, int]:
