@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
@@ -728,21 +729,14 @@ class Brain:
         rng_m, bearing = dec["range_m"].tolist(), dec["bearing_rad"].tolist()
         alpha, last_rx = dec["cone_alpha_rad"].tolist(), state.last_rx_s.tolist()
         x_all, P_all = state.x.copy(), state.P.copy()  # the diagnostics' own copy (two, not 2 S)
-        neighbours = tuple(
+        # positional, from a list comprehension: built for every neighbour at every step
+        neighbours = tuple([
             NeighbourDiagnostics(
-                sender_id=sid,
-                slot=s,
-                x=x_all[s],
-                P=P_all[s],
-                rel_pos_body_m=(rel_pos[s][0], rel_pos[s][1]),
-                rel_vel_body_mps=(rel_vel[s][0], rel_vel[s][1]),
-                range_m=rng_m[s],
-                bearing_rad=bearing[s],
-                cone_alpha_rad=alpha[s],
-                last_rx_s=last_rx[s],
+                sid, s, x_all[s], P_all[s], tuple(rel_pos[s]), tuple(rel_vel[s]), rng_m[s],
+                bearing[s], alpha[s], last_rx[s],
             )
-            for sid, s in sorted(self._slot_of.items(), key=lambda kv: kv[1])
-        )
+            for sid, s in sorted(self._slot_of.items(), key=_by_slot)
+        ])  # fmt: skip
         rule_e = Rule(int(rule))
         diag = BrainDiagnostics(
             t_s=float(t_s),
@@ -760,6 +754,9 @@ class Brain:
             n_reset=n_reset,
         )
         return VelocityCommand(float(cmd[0]), float(cmd[1]), rule_e), diag
+
+
+_by_slot = operator.itemgetter(1)  #: sort (sender id, slot) pairs by slot
 
 
 def _compiled_glue(params: BrainParams):
