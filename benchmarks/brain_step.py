@@ -83,7 +83,7 @@ def _time_single(params: BrainParams) -> float:
         t0 = time.perf_counter()
         for k, (own, rx) in enumerate(inputs):
             for i, brain in enumerate(brains):
-                o = OwnState(0.1 * k, *(float(np.asarray(a)[0, i]) for a in own))
+                o = OwnState(0.1 * k, *(float(np.asarray(a)[0, i]) for a in own[:6]))
                 recs = [
                     Reception(
                         NeighbourMessage(
