@@ -175,12 +175,9 @@ def own_state_problem(
         return "not_finite"
     if not (isfinite(n) and isfinite(e) and isfinite(t)):
         return "not_finite"
-    if math.hypot(vx, vy) > limits.max_speed_mps:
-        return "speed"
-    if h < limits.min_height_m or h > limits.max_height_m:
-        return "height"
-    if abs(yaw) > limits.max_abs_yaw_rad:
-        return "yaw"
+    problem = _motion_problem(vx, vy, yaw, h, limits)
+    if problem is not None:
+        return problem
     if max(abs(n), abs(e)) > limits.max_abs_position_m:
         return "position"
     if last_t_s is not None and t < last_t_s:
@@ -199,6 +196,11 @@ def message_problem(msg: NeighbourMessage, limits: SanityLimits = SanityLimits()
     isfinite = math.isfinite
     if not (isfinite(vx) and isfinite(vy) and isfinite(yaw) and isfinite(h)):
         return "not_finite"
+    return _motion_problem(vx, vy, yaw, h, limits)
+
+
+def _motion_problem(vx: float, vy: float, yaw: float, h: float, limits: SanityLimits) -> str | None:
+    """The speed, height and yaw checks own states and messages share (finite inputs)."""
     if math.hypot(vx, vy) > limits.max_speed_mps:
         return "speed"
     if h < limits.min_height_m or h > limits.max_height_m:
