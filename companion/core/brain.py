@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
@@ -636,7 +637,12 @@ class BrainDiagnostics:
 
 
 class Brain:
-    """One drone's Brain: sender ids mapped to slots of a `BatchBrain` kernel of batch shape ()."""
+    """One drone's Brain: sender ids mapped to slots of a `BatchBrain` kernel of batch shape ().
+
+    The Brain owns the arrays of `state`: on the compiled path a step updates them in place
+    (no per-step copy of every filter). To start another Brain from this one's state, give it
+    a copy (`BrainState(*(None if a is None else a.copy() for a in brain.state))`).
+    """
 
     def __init__(self, params: BrainParams, own_id: int) -> None:
         self.params = params
@@ -696,14 +702,21 @@ class Brain:
 
         n_acc = n_gated = n_reset = 0
         created: list[int] = []
+        glue = _compiled_glue(p)
         for rd in rounds:
-            state, ing = ingest(p, state, own_a, _reception_arrays(rd, p.n_slots))
-            n_acc += int(ing["accepted"].sum())
-            n_ignored += int(ing["ignored"].sum())
-            n_gated += int(ing["n_gated"].sum())
-            n_reset += int(ing["reset"].sum())
-            by_slot = {s: i for i, s in self._slot_of.items()}
-            created += [by_slot[s] for s in np.flatnonzero(ing["created"])]
+            rx_a = _reception_arrays(rd, p.n_slots)
+            if glue is not None:  # this Brain owns its arrays: the kernel updates them in place
+                state, ing = glue.ingest(p, state, own_a, rx_a, inplace=True)
+            else:
+                state, ing = ingest(p, state, own_a, rx_a)
+            count = np.count_nonzero  # a single Brain's few slots: C counts, not ndarray.sum
+            n_acc += count(ing["accepted"])
+            n_ignored += count(ing["ignored"])
+            n_gated += sum(ing["n_gated"].tolist())
+            n_reset += count(ing["reset"])
+            if count(ing["created"]):
+                by_slot = {s: i for i, s in self._slot_of.items()}
+                created += [by_slot[s] for s in np.flatnonzero(ing["created"])]
         # a sender whose first message was dropped holds no slot
         active = state.active.tolist()
         for sid in [i for i, s in self._slot_of.items() if not active[s]]:
@@ -716,21 +729,14 @@ class Brain:
         rng_m, bearing = dec["range_m"].tolist(), dec["bearing_rad"].tolist()
         alpha, last_rx = dec["cone_alpha_rad"].tolist(), state.last_rx_s.tolist()
         x_all, P_all = state.x.copy(), state.P.copy()  # the diagnostics' own copy (two, not 2 S)
-        neighbours = tuple(
+        # positional, from a list comprehension: built for every neighbour at every step
+        neighbours = tuple([
             NeighbourDiagnostics(
-                sender_id=sid,
-                slot=s,
-                x=x_all[s],
-                P=P_all[s],
-                rel_pos_body_m=(rel_pos[s][0], rel_pos[s][1]),
-                rel_vel_body_mps=(rel_vel[s][0], rel_vel[s][1]),
-                range_m=rng_m[s],
-                bearing_rad=bearing[s],
-                cone_alpha_rad=alpha[s],
-                last_rx_s=last_rx[s],
+                sid, s, x_all[s], P_all[s], tuple(rel_pos[s]), tuple(rel_vel[s]), rng_m[s],
+                bearing[s], alpha[s], last_rx[s],
             )
-            for sid, s in sorted(self._slot_of.items(), key=lambda kv: kv[1])
-        )
+            for sid, s in sorted(self._slot_of.items(), key=_by_slot)
+        ])  # fmt: skip
         rule_e = Rule(int(rule))
         diag = BrainDiagnostics(
             t_s=float(t_s),
@@ -748,6 +754,18 @@ class Brain:
             n_reset=n_reset,
         )
         return VelocityCommand(float(cmd[0]), float(cmd[1]), rule_e), diag
+
+
+_by_slot = operator.itemgetter(1)  #: sort (sender id, slot) pairs by slot
+
+
+def _compiled_glue(params: BrainParams):
+    """The compiled glue module when it serves these params right now, else None."""
+    if not compiled.enabled():
+        return None
+    from companion.core.compiled import brain_glue
+
+    return brain_glue if brain_glue.supported(params) else None
 
 
 _OWN_FIELDS = ("vx_body_mps", "vy_body_mps", "yaw_rad", "height_m", "north_m", "east_m")
