@@ -28,7 +28,7 @@
   (the whole table); ratios in `pipeline_speedup`. Same run, same load: those ratios are what
   to compare across machines.
 
-Usage: `.venv/bin/python benchmarks/ground.py [--drones 20] [--seconds 15]`. The fake swarm is
+Usage: `.venv/bin/python benchmarks/ground_view.py [--drones 20] [--seconds 15]`. The fake swarm is
 started with the same supervision as `swarmlink sim` (it dies with this script).
 """
 
