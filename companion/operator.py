@@ -146,19 +146,23 @@ class DaemonParams:
 
 
 def estimate_of(n: NeighbourDiagnostics) -> Estimate:
-    """Range, bearing and their 1-sigma from the filter's position covariance (linearised)."""
+    """Range, bearing and their 1-sigma from the filter's position covariance (linearised).
+
+    Plain floats: the daemon calls this for every neighbour at every step (numpy's per-call cost
+    was the daemon's largest item outside the Brain).
+    """
     x, y = float(n.x[X]), float(n.x[Y])
-    cov = np.asarray(n.P)[np.ix_((X, Y), (X, Y))]
+    P = n.P
+    pxx, pxy, pyy = float(P[X, X]), 0.5 * (float(P[X, Y]) + float(P[Y, X])), float(P[Y, Y])
     r2 = max(x * x + y * y, 1e-9)
-    r = math.sqrt(r2)
-    j_r = np.array([x / r, y / r])
-    j_b = np.array([-y / r2, x / r2])
+    var_r = (x * x * pxx + 2.0 * x * y * pxy + y * y * pyy) / r2  # J_r = (x, y) / r
+    var_b = (y * y * pxx - 2.0 * x * y * pxy + x * x * pyy) / (r2 * r2)  # J_b = (-y, x) / r^2
     return Estimate(
         sender_id=n.sender_id,
         range_m=float(n.range_m),
         bearing_rad=float(n.bearing_rad),
-        range_sd_m=math.sqrt(max(float(j_r @ cov @ j_r), 0.0)),
-        bearing_sd_rad=math.sqrt(max(float(j_b @ cov @ j_b), 0.0)),
+        range_sd_m=math.sqrt(max(var_r, 0.0)),
+        bearing_sd_rad=math.sqrt(max(var_b, 0.0)),
     )
 
 
