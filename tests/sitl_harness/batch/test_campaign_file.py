@@ -162,7 +162,7 @@ def test_brain_and_sim_grids_and_their_names(tmp_path):
         ),
         ("{ colour = [1] }", "sweeps.noise_team.grid.colour: unknown parameter 'colour'"),
         ('{ "sim.duration_s" = [] }', "sweeps.noise_team.grid.sim.duration_s: an empty grid"),
-        ("{ team_size = [2, 9] }", "sweeps.noise_team (noise_team) (config 1, 9 MAVs)"),
+        ("{ team_size = [2, 33] }", "sweeps.noise_team (noise_team) (config 1, 33 MAVs)"),
         ('{ "brain.no_such" = [1] }', "brain: unknown key 'no_such'"),
         (
             '{ "channel.gamma" = [-1.0] }',
