@@ -104,14 +104,9 @@ class _Linearised:
 
 
 @dataclass(frozen=True, slots=True)
-class ProcessModel:
-    """Eq. 4: relative position integrates (v_jRi - v_i) dt; everything else is constant.
-
-    Q is eq. 7, diagonal, applied once per step (as in the paper). Defaults are the paper's tuning:
-    sigma_Qp = 0.1 (high trust in the position update), the others 0.5. Like the paper, the model
-    holds headings constant between messages: when the receiver turns, p_ji turns with its body
-    frame and only Q absorbs that (fine for slow turns; at 0.1 rad/s the error roughly doubles).
-    """
+class ProcessNoise:
+    """Eq. 7's diagonal Q, shared by the process models: SDs of position, velocities, yaws and
+    heights, applied once per step (as in the paper). Defaults are the paper's tuning."""
 
     sigma_qp: float = 0.1
     sigma_qv: float = 0.5
@@ -127,6 +122,17 @@ class ProcessModel:
         """Diagonal of Q, shape (10,)."""
         sd = [self.sigma_qp] * 2 + [self.sigma_qv] * 4 + [self.sigma_qpsi] * 2 + [self.sigma_qz] * 2
         return np.square(np.asarray(sd, dtype=float))
+
+
+@dataclass(frozen=True, slots=True)
+class ProcessModel(ProcessNoise):
+    """Eq. 4: relative position integrates (v_jRi - v_i) dt; everything else is constant.
+
+    Q is eq. 7, diagonal, applied once per step (as in the paper). Defaults are the paper's tuning:
+    sigma_Qp = 0.1 (high trust in the position update), the others 0.5. Like the paper, the model
+    holds headings constant between messages: when the receiver turns, p_ji turns with its body
+    frame and only Q absorbs that (fine for slow turns; at 0.1 rad/s the error roughly doubles).
+    """
 
     def function(self, x: ArrayLike, dt_s: ArrayLike) -> NDArray[np.float64]:
         """x_{k+1} = f(x_k, dt) for per-filter `dt_s` of the batch shape (or a scalar)."""
@@ -149,7 +155,7 @@ class ProcessModel:
 
 
 @dataclass(frozen=True, slots=True)
-class TurningProcessModel:
+class TurningProcessModel(ProcessNoise):
     """Eq. 4 for turning drones: the receiver's yaw rate turns its body frame, so p_ji, v_i and
     v_jRi (all in that frame) rotate by -omega_i dt; the yaws advance by their rates.
 
@@ -159,21 +165,6 @@ class TurningProcessModel:
     rate comes from the own autopilot, the neighbour's from its messages (a field, or successive
     yaws). Linear in x for given rates, so F is the transition matrix itself. Same Q as eq. 7.
     """
-
-    sigma_qp: float = 0.1
-    sigma_qv: float = 0.5
-    sigma_qpsi: float = 0.5
-    sigma_qz: float = 0.5
-
-    def __post_init__(self) -> None:
-        if min(self.sigma_qp, self.sigma_qv, self.sigma_qpsi, self.sigma_qz) < 0:
-            raise ValueError(f"process noise SDs must be >= 0: {self}")
-
-    @property
-    def noise_var(self) -> NDArray[np.float64]:
-        """Diagonal of Q, shape (10,)."""
-        sd = [self.sigma_qp] * 2 + [self.sigma_qv] * 4 + [self.sigma_qpsi] * 2 + [self.sigma_qz] * 2
-        return np.square(np.asarray(sd, dtype=float))
 
     def jacobian(
         self,
