@@ -209,8 +209,8 @@ def faulted(tmp_path_factory) -> Run:
         m = out1.mark()
         run.marks["vehicle_kill"] = time.monotonic()
         procs.kill(vehicles[1])
-        m = out1.wait("link_lost:", m)
-        out1.wait("commanding_stopped:", m)
+        # both follow the kill; their order is a race between the state and control loops
+        m = max(out1.wait("link_lost:", m), out1.wait("commanding_stopped:", m))
         run.marks["vehicle_restart"] = time.monotonic()
         procs.start(vehicle_argv[1], ready="listening")
         m = out1.wait("link_restored:", m)

@@ -32,15 +32,17 @@ m = mavutil.mavlink_connection(sys.argv[1], source_system=1, source_component=19
 m.mav.heartbeat_send(18, 8, 0, 0, 4)            # udpout: speak first so the vehicle hears us
 hb = m.wait_heartbeat(timeout=30)
 ts, tc = hb.get_srcSystem(), hb.get_srcComponent()  # target_component stays 0 otherwise
-def command(cmd, *p, result=0):
-    p = list(p) + [0] * (7 - len(p))
+def command(cmd, *p, result=0):  # an ACK carries no sequence: one with another result can be
+    p = list(p) + [0] * (7 - len(p))  # the late answer to a retry of the previous same-id command
+    seen = []
     for attempt in range(10):
         m.mav.command_long_send(ts, tc, cmd, attempt, *p)
         ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
         if ack is not None and ack.command == cmd:
-            assert ack.result == result, (cmd, ack.result)
-            return
-    raise SystemExit(f"no COMMAND_ACK for {cmd}")
+            if ack.result == result:
+                return
+            seen.append(ack.result)
+    raise SystemExit(f"no COMMAND_ACK {result} for {cmd}: {seen}")
 def requested(name):  # a late ACK of an earlier 512 can end `command` before the message came
     return m.messages.get(name) or m.recv_match(type=name, blocking=True, timeout=10)
 command(512, 148)                                # REQUEST_MESSAGE AUTOPILOT_VERSION
