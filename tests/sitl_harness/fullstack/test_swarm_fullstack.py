@@ -1,6 +1,6 @@
 """Full-stack `swarmlink sim` runs: real processes, real MAVLink, real zenoh, the real daemons.
 
-One 3-drone run (45 s of flight, its ground view also served to Foxglove) is shared by the first
+One 3-drone run (60 s of flight, its ground view also served to Foxglove) is shared by the first
 tests, including the ground path (ground.mcap, `swarmlink ground report`); then a no-avoidance
 collision,
 a crash of a vehicle mid-run, and Ctrl-C of the `swarmlink sim` process. Nothing here times the
@@ -54,7 +54,7 @@ def _no_child_left(metrics: dict, out_dir: Path) -> None:
     assert _alive_with(str(out_dir)) == []
 
 
-FLIGHT_S = 45.0  #: flight time of the shared 3-drone run
+FLIGHT_S = 60.0  #: flight time of the shared 3-drone run (see three_drones for why)
 
 #: The shared run flies FLIGHT_S of real time (plus start-up, stop and plotting) inside the setup
 #: of whichever of its tests runs first: the suite's 120 s per-test limit, a hang guard, is less
@@ -66,11 +66,15 @@ pytestmark = pytest.mark.timeout(600)
 @pytest.fixture(scope="module")
 def three_drones(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim3") / "run"
-    # UWB ranges and 45 s of flight: range-only estimates of a neighbour flying a straight line
+    # UWB ranges and 60 s of flight: range-only estimates of a neighbour flying a straight line
     # are ambiguous (the mirror image about the relative velocity fits as well) until one of the
     # two turns, so some pairs need more than 20 s to converge. The batch simulator, noise-free
     # own state like here, 3 drones, 4 m: the check below fails in 14 of 88 collision-free runs
-    # of 30 s and in none of 87 of 45 s (RSSI needs longer still; the runs below fly RSSI)
+    # of 30 s and in none of 87 of 45 s (RSSI needs longer still; the runs below fly RSSI).
+    # With the vehicle dynamics fitted to ArduPilot (smoother turns than the paper's lag) the
+    # relative tracks stay straight longer: batch, 0.1 m drones (fewer runs end in a collision), 80
+    # seeds: the check fails in 4 of 52 collision-free runs of 45 s (paper lag: 0 of 49) and in
+    # 1 of 52 of 60 s, hence 60 s
     scenario = Scenario(drones=3, duration_s=FLIGHT_S, seed=3, radio="uwb", live="plain")
     stream = io.StringIO()
     seen: dict = {}  # what a Foxglove client received from the run's ground view
