@@ -247,7 +247,9 @@ def test_ground_report_of_the_run_matches_its_metrics(three_drones, tmp_path):
     assert pairs(held) == {(int(a), int(b)) for a, b in pairs(metrics)}
     assert all(q["samples"] > 100 for q in held["pairs"]), held["pairs"]
     assert held["collided"] == metrics["collided"]
-    assert held["flight_time_s"] >= metrics["recorded_s"] - 1.0  # it heard the whole flight
+    # it heard the whole flight (its grid spans take-off to landing: more than the sim's record,
+    # which starts once every drone is airborne); flight_time_s cannot say so when a run collided
+    assert (held["samples"] - 1) / held["rate_hz"] >= metrics["recorded_s"] - 1.0
     for report, range_tol, bearing_tol in (
         (held, GROUND_HELD_RANGE_TOL_M, GROUND_HELD_BEARING_TOL_RAD),
         (fresh, GROUND_FRESH_RANGE_TOL_M, GROUND_FRESH_BEARING_TOL_RAD),
