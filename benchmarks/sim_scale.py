@@ -9,7 +9,7 @@ judged from what the run recorded:
   half a period of a reception-driven one, so gaps up to 1.5 periods are on time);
   late_fraction = late / expected setpoints (flight x rate);
 - air node keeping up: it delivered >= 99 % of (transmissions x (N - 1)) (the channel is
-  lossless here) and every link was heard at >= 90 % of the radio rate.
+  lossless here) and every link was heard at >= 96 % of the radio rate (4.8 Hz at 5 Hz).
 
 A size passes when late_fraction < 1 % and the air node keeps up (a failing size is re-run
 `--retries` times: other work on a shared machine comes and goes; the 1-minute load average is
@@ -17,6 +17,7 @@ recorded with every run); `max_realtime_drones` is the largest size below the fi
 failed every attempt (the search stops there). CPU is the children's
 user+system time over the run's wall time, in cores, and per drone relative to the first
 (baseline) size of the same run. Prints one JSON object on stdout; progress goes to stderr.
+Ctrl-C or SIGTERM ends the run in progress and the search with it (the JSON says `interrupted`).
 
     .venv/bin/python benchmarks/sim_scale.py [--sizes 3,6,10,15,20,25] [--flight-s 20]
 """
@@ -42,6 +43,7 @@ from sitl_harness.fullstack.run import run_sim
 from sitl_harness.fullstack.scenario import Scenario
 
 LATE_PERIODS = 2.0  #: a setpoint gap longer than this many control periods is late
+MIN_LINK_SHARE = 0.96  #: every link heard at >= 96 % of the radio rate (4.8 Hz of 5 Hz)
 _STATS = re.compile(r"transmissions=(\d+), delivered=(\d+)")
 
 
@@ -129,7 +131,7 @@ def run_size(n: int, flight_s: float, seed: int, work: Path) -> dict:
         row["realtime"] = (
             row["late_fraction"] < 0.01
             and row["air_delivered_ratio"] >= 0.99
-            and row["link_rate_min_hz"] >= 0.9 * sc.radio_hz
+            and row["link_rate_min_hz"] >= MIN_LINK_SHARE * sc.radio_hz
         )
     else:
         row["realtime"] = False
@@ -154,6 +156,8 @@ def main() -> int:
                 row = run_size(n, args.flight_s, args.seed + attempt, work / f"try{attempt}")
                 row["attempt"] = attempt
                 rows.append(row)
+                if row["ended_by"] == "interrupted":  # Ctrl-C / SIGTERM: stop, report what ran
+                    break
                 print(
                     f"sim_scale: {n} drones (attempt {attempt}): realtime={row['realtime']} "
                     f"late={row.get('late_fraction', float('nan')):.4f} "
@@ -184,13 +188,14 @@ def main() -> int:
                 "max_realtime_drones": max(
                     (n for n in passing if all(f > n for f in failed)), default=0
                 ),
-                "target_drones": 20,
+                "target_drones": 25,
                 "cpu_cores_per_drone": per_drone,
                 "idle_machine_estimate_drones": (
                     int((os.cpu_count() or 1) * 0.9 / per_drone) if per_drone else None
                 ),  # an estimate (90 % of all cores), not a measurement
                 "load_avg_1min_max": max(r["load_avg_1min_at_end"] for r in rows),
-                "criteria": "gaps > 2 periods < 1 %, air delivered >= 99 %, links >= 4.5 Hz",
+                "criteria": "gaps > 2 periods < 1 %, air delivered >= 99 %, links >= 4.8 Hz",
+                "interrupted": any(r["ended_by"] == "interrupted" for r in rows),
                 "flight_s": args.flight_s,
                 "cpus": os.cpu_count(),
                 "baseline_drones": base["drones"],
