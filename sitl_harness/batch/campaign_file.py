@@ -7,7 +7,8 @@ The file (see configs/campaigns/paper.toml for a documented example)::
     [[configs]]  id, arena_side_m, diameter_m, note, team_sizes (only these; e.g. an arena
                  sized for one team size)
     [defaults]   sim = {...}, channel = {...}, brain = {...}   (for every variant)
-    [variants.NAME]  description, avoidance, configs, team_sizes, runs, compare_to,
+    [variants.NAME]  description, avoidance, decider ("brain" | "oracle": the decision on
+                     true relative states), configs, team_sizes, runs, compare_to,
                      optional (run only when named with --variants),
                      sim = {...}, channel = {...}, brain = {...}
     [sweeps.NAME]    description, base, configs, runs, optional,
@@ -27,7 +28,7 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
@@ -69,6 +70,7 @@ class Overrides(_Strict):
 class Variant(Overrides):
     description: str = ""
     avoidance: bool = True
+    decider: Literal["brain", "oracle"] = "brain"  #: "oracle": the decision on true states
     configs: list[PositiveInt] | None = None  #: None: every configuration
     team_sizes: list[PositiveInt] | None = None  #: None: the campaign's
     runs: PositiveInt | None = None  #: None: the campaign's
@@ -276,7 +278,16 @@ def _expand(
                 if c.team_sizes is not None and m not in c.team_sizes:
                     continue
                 try:
-                    cell = Cell(c.arena_side_m, c.diameter_m, m, v.avoidance, sim, channel, brain)
+                    cell = Cell(
+                        c.arena_side_m,
+                        c.diameter_m,
+                        m,
+                        v.avoidance,
+                        sim,
+                        channel,
+                        brain,
+                        v.decider,
+                    )
                     validate_brain_overrides(cell)
                 except (ParameterError, TypeError, ValueError) as exc:
                     problems.append(f"  {where} (config {cid}, {m} MAVs): {exc}")

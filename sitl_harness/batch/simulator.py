@@ -42,6 +42,9 @@ from sitl_harness.channel import ChannelParams, LinkNoise, draw_link_noise, samp
 from sitl_harness.errors import ParameterError
 
 MAX_TEAM_SIZE = 32  #: largest team a cell may hold
+#: who decides in a cell: "brain" (estimates from the radio) or "oracle" (the same decision on
+#: true relative positions and velocities, `sitl_harness.batch.oracle`: the decision rule's limit)
+DECIDERS: tuple[str, ...] = ("brain", "oracle")
 NOISE_BLOCK_TICKS = 64  #: ticks of noise drawn per run at a time
 PROGRESS_EVERY_TICKS = 100  #: how often `simulate` reports its simulated time
 
@@ -117,8 +120,11 @@ class Cell:
     sim: SimParams = field(default_factory=SimParams)
     channel: ChannelParams = field(default_factory=ChannelParams)
     brain: dict[str, Any] = field(default_factory=dict)  #: BrainParams overrides
+    decider: str = "brain"  #: one of DECIDERS
 
     def __post_init__(self) -> None:
+        if self.decider not in DECIDERS:
+            raise ParameterError(f"decider must be one of {DECIDERS}, got {self.decider!r}")
         if not 1 <= self.team_size <= MAX_TEAM_SIZE:
             raise ParameterError(f"team_size={self.team_size} must be 1..{MAX_TEAM_SIZE}")
         if not (self.diameter_m > 0 and self.arena_side_m > 2 * self.sim.start_inset_m):
@@ -157,6 +163,8 @@ def resolved(cell: Cell) -> dict[str, Any]:
         "sim": dataclasses.asdict(cell.sim),
         "channel": dataclasses.asdict(cell.channel),
         "brain": dict(cell.brain),
+        # only when not the default, so the stored parameters of earlier campaigns stay the same
+        **({"decider": cell.decider} if cell.decider != "brain" else {}),
     }
 
 
@@ -170,6 +178,7 @@ def cell_from_resolved(params: dict[str, Any]) -> Cell:
         sim=SimParams(**params["sim"]),
         channel=ChannelParams(**params["channel"]),
         brain=dict(params["brain"]),
+        decider=params.get("decider", "brain"),
     )
 
 
@@ -344,7 +353,8 @@ def simulate(
     so a caller can store results while the rest of the batch is still flying. With
     `with_series`, metrics also carry the trajectories (`t_s`, `pos_ne_m`, `yaw_rad`) and per-pair
     error series, for plots. `decider_factory(cell, n_runs)` replaces the Brain (for tools that
-    compare deciders); by default every drone runs `BrainDecider`; a decider with an
+    compare deciders); by default the cell's `decider` says who decides (`BrainDecider`, or
+    `OracleDecider` for "oracle"); a decider with an
     `observe_truth(pos_ne_m, vel_ne_mps)` method is given the true state before every step
     (`sitl_harness.batch.oracle`). `on_tick(t_s)` is called
     every `PROGRESS_EVERY_TICKS` ticks, for progress displays.
@@ -356,6 +366,10 @@ def simulate(
     arena = cell.arena
     mc = dynamics.MulticopterParams(tau_s=sim.tau_s, max_accel_mps2=sim.max_accel_mps2)
     dyn = dynamics.Dynamics(sim.dynamics, paper=mc)  # type: ignore[arg-type]
+    if decider_factory is None and cell.decider == "oracle":
+        from sitl_harness.batch.oracle import OracleDecider  # imports this module
+
+        decider_factory = OracleDecider
     decider = (decider_factory or BrainDecider)(cell, r_total)
     observe_truth = getattr(decider, "observe_truth", None)
 

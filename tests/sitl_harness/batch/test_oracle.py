@@ -36,3 +36,51 @@ def test_oracle_estimates_are_the_truth_in_the_measured_frame():
     assert m["range_rmse_m"] == pytest.approx(0.0, abs=1e-6)
     assert m["bearing_rmse_rad"] == pytest.approx(0.0, abs=1e-6)
     assert np.isfinite(m["range_rmse_m"])
+
+
+ORACLE_CAMPAIGN = """
+[campaign]
+name = "oracle_check"
+seed = 3
+runs = 3
+team_sizes = [3]
+[[configs]]
+id = 11
+arena_side_m = 4.0
+diameter_m = 0.5
+[defaults]
+sim = { duration_s = 20.0, yaw_rad = [0.0, 1.0, 2.0] }
+[variants.estimates]
+[variants.oracle]
+decider = "oracle"
+"""
+
+
+def test_a_campaign_variant_can_be_the_oracle(tmp_path):
+    """`decider = "oracle"` in a variant: its runs are the oracle's, stored like any other; a
+    Brain cell's stored parameters carry no decider key (earlier campaigns resume unchanged)."""
+    import json
+    import sqlite3
+
+    from sitl_harness.batch.campaign import run_campaign
+    from sitl_harness.batch.campaign_file import load_campaign
+    from sitl_harness.batch.simulator import resolved
+
+    path = tmp_path / "oracle.toml"
+    path.write_text(ORACLE_CAMPAIGN)
+    campaign = load_campaign(path)
+    cells = {t.variant: t for t in campaign.tasks}
+    assert cells["oracle"].cell.decider == "oracle" and cells["estimates"].cell.decider == "brain"
+    assert "decider" not in resolved(cells["estimates"].cell)
+    run_campaign(campaign, tmp_path / "out", jobs=1, quiet=True)
+    task = cells["oracle"]
+    expected = simulate(task.cell, list(task.seeds), decider_factory=OracleDecider)
+    with sqlite3.connect(tmp_path / "out" / "results.sqlite") as db:
+        cols = [r[1] for r in db.execute("PRAGMA table_info(runs)")]
+        rows = [dict(zip(cols, r, strict=True)) for r in db.execute("SELECT * FROM runs")]
+    oracle_rows = sorted((r for r in rows if r["variant"] == "oracle"), key=lambda r: r["run"])
+    assert [r["flight_time_s"] for r in oracle_rows] == [m["flight_time_s"] for m in expected]
+    assert [r["range_rmse_m"] for r in oracle_rows] == pytest.approx(
+        [m["range_rmse_m"] for m in expected], abs=1e-9
+    )
+    assert all(json.loads(r["params"])["decider"] == "oracle" for r in oracle_rows)
