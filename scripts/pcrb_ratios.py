@@ -12,9 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
-from sitl_harness.batch.pcrb import run_bounds
+from sitl_harness.batch.pcrb import rmse_over_bound
 from sitl_harness.batch.simulator import Cell, SimParams, simulate
 from sitl_harness.channel import ChannelParams
 
@@ -42,21 +40,13 @@ def main(argv: list[str] | None = None) -> int:
                 side, diameter, n, sim=sim, channel=ChannelParams(measure=radio, uwb_noise_m=0.1),
                 brain={"hypotheses": args.hypotheses},
             )  # fmt: skip
-            err2, bound2 = [], []
-            for run in simulate(cell, seeds, with_series=True):
-                t = np.asarray(run["t_s"])
-                bounds = run_bounds(
-                    run, sim.height_m, sim.control_dt_s, sim.ticks_per_message, radio
-                )
-                for err, bound in bounds.values():
-                    late = (t > args.after) & np.isfinite(err)
-                    err2.append(err[late] ** 2)
-                    bound2.append(bound[late] ** 2)
-            e, b = np.concatenate(err2), np.concatenate(bound2)
-            rmse, pcrb = float(np.sqrt(e.mean())), float(np.sqrt(b.mean()))
+            runs = simulate(cell, seeds, with_series=True)
+            res = rmse_over_bound(
+                runs, sim.height_m, sim.control_dt_s, sim.ticks_per_message, radio, args.after
+            )
             rows.append(
-                {"case": label, "radio": radio, "samples": int(e.size), "rmse_m": rmse,
-                 "pcrb_m": pcrb, "ratio": rmse / pcrb}
+                {"case": label, "radio": radio, "samples": res.samples, "rmse_m": res.rmse_m,
+                 "pcrb_m": res.pcrb_m, "ratio": res.ratio}
             )  # fmt: skip
             print(json.dumps(rows[-1]), flush=True)
     print("| case | radio | RMSE m | PCRB m | RMSE / PCRB |\n| --- | --- | --- | --- | --- |")

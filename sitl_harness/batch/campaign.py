@@ -353,6 +353,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     rep_p = sub.add_parser("report", help="summary.json, tables and figures of a results dir")
     rep_p.add_argument("dir", type=Path, help="results directory of a campaign")
     rep_p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    rep_p.add_argument(
+        "--pcrb", type=int, default=0, metavar="N",
+        help="localization RMSE over the PCRB from the first N runs of every cell (re-simulated)",
+    )  # fmt: skip
+    rep_p.add_argument(
+        "--pcrb-seconds", type=float, default=60.0, metavar="S",
+        help="fly the first S seconds of those runs [60]",
+    )  # fmt: skip
+    rep_p.add_argument(
+        "--pcrb-after", type=float, default=20.0, metavar="S",
+        help="compare after S seconds (converged) [20]",
+    )  # fmt: skip
 
     original = parser.parse_known_args
 
@@ -371,7 +383,13 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.action == "report":
-            report.write_report(args.dir, figures=not args.no_figures)
+            if args.pcrb < 0 or not 0 <= args.pcrb_after < args.pcrb_seconds:
+                print("need --pcrb >= 0 and 0 <= --pcrb-after < --pcrb-seconds", file=sys.stderr)
+                return 2
+            report.write_report(
+                args.dir, figures=not args.no_figures, pcrb_runs=args.pcrb,
+                pcrb_seconds=args.pcrb_seconds, pcrb_after_s=args.pcrb_after,
+            )  # fmt: skip
             return 0
         if args.action != "run":
             print("usage: swarmlink campaign [run] FILE --out DIR | report DIR", file=sys.stderr)

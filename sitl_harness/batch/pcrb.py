@@ -19,14 +19,16 @@ with_series=True)`: positions and yaws; velocities by differences of positions).
 
 from __future__ import annotations
 
-from typing import Literal
+import dataclasses
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.core.frames import ne_to_body
-from companion.core.models import Models, ProcessModel
+from companion.core.models import Models, OwnStateModel, ProcessModel, RssiModel, UwbRangeModel
 from companion.core.state import N_STATE, PSI_I, PSI_J, VX_I, VX_JRI, VY_I, VY_JRI, Z_I, Z_J, X, Y
+from sitl_harness.batch.simulator import Cell, simulate
 
 Radio = Literal["rssi", "uwb"]
 DEFAULT_MODELS = Models()  #: the paper's models and noises
@@ -187,3 +189,65 @@ def run_bounds(
             bound = pair_bound_m(x, sends, dt_s, radio, models, process=proc)
             out[(rx, tx)] = (position_errors_m(run, rx, tx), bound)
     return out
+
+
+class BoundRatio(NamedTuple):
+    """Localization RMSE over the bound, pooled over every ordered pair and run after `after_s`."""
+
+    samples: int
+    rmse_m: float
+    pcrb_m: float
+
+    @property
+    def ratio(self) -> float:
+        return self.rmse_m / self.pcrb_m if self.pcrb_m > 0 else float("nan")
+
+
+def rmse_over_bound(
+    runs: list[dict], height_m: float, dt_s: float, ticks_per_message: int, radio: Radio,
+    after_s: float, models: Models = DEFAULT_MODELS,
+) -> BoundRatio:  # fmt: skip
+    """sqrt(mean err^2) and sqrt(mean bound^2) of `with_series` runs after `after_s` (converged):
+    the samples where a filter had an estimate, of every ordered pair."""
+    err2, bound2 = [np.empty(0)], [np.empty(0)]
+    for run in runs:
+        t = np.asarray(run["t_s"])
+        bounds = run_bounds(run, height_m, dt_s, ticks_per_message, radio, models)
+        for err, bound in bounds.values():
+            late = (t > after_s) & np.isfinite(err)
+            err2.append(err[late] ** 2)
+            bound2.append(bound[late] ** 2)
+    e, b = np.concatenate(err2), np.concatenate(bound2)
+    if e.size == 0:
+        return BoundRatio(0, float("nan"), float("nan"))
+    return BoundRatio(int(e.size), float(np.sqrt(e.mean())), float(np.sqrt(b.mean())))
+
+
+def cell_models(cell: Cell) -> Models | None:
+    """The models with the cell's true noises (own state, RSSI or UWB), or None where the bound
+    does not apply: a radio measuring both, or a noise of zero (infinite information)."""
+    sim, ch = cell.sim, cell.channel
+    noises = (sim.sigma_v_mps, sim.sigma_psi_rad, sim.sigma_z_m)
+    noises += (ch.rssi_noise_db,) if ch.measure == "rssi" else (ch.uwb_noise_m,)
+    if ch.measure not in ("rssi", "uwb") or min(noises) <= 0:
+        return None
+    return Models(
+        own=OwnStateModel(sim.sigma_v_mps, sim.sigma_psi_rad, sim.sigma_z_m),
+        rssi=RssiModel(ch.pn_dbm, ch.gamma, ch.rssi_noise_db),
+        uwb=UwbRangeModel(ch.uwb_noise_m),
+    )
+
+
+def cell_bound_ratio(cell: Cell, seeds: list[int], seconds: float, after_s: float) -> BoundRatio:
+    """Fly the first `seconds` of the cell's runs of `seeds` again with series (the same seeds
+    fly the same first seconds) and compare their localization error with the bound built on
+    the cell's true noises (`cell_models`; NaN where it does not apply)."""
+    models = cell_models(cell)
+    if models is None:
+        return BoundRatio(0, float("nan"), float("nan"))
+    sim = dataclasses.replace(cell.sim, duration_s=min(seconds, cell.sim.duration_s))
+    runs = simulate(dataclasses.replace(cell, sim=sim), seeds, with_series=True)
+    return rmse_over_bound(
+        runs, sim.height_m, sim.control_dt_s, sim.ticks_per_message, cell.channel.measure,
+        after_s, models,
+    )  # fmt: skip

@@ -24,6 +24,13 @@ team sizes (collisions per flight hour and mean flight time against team size, a
 variant, a row per family of cells: see `team_size_lines`); and sweep_NAME.png for every sweep
 of the campaign file (`sitl_harness.batch.sweep_plot`: each metric against the swept parameter,
 95 % intervals).
+
+With `pcrb_runs` > 0 (`campaign report --pcrb N`) the first N stored runs of every Brain cell fly
+their first `pcrb_seconds` again with series and their localization error is compared with the
+posterior Cramer-Rao bound (`sitl_harness.batch.pcrb.cell_bound_ratio`, the cell's true noises)
+after `pcrb_after_s`: `pcrb_ratio` (RMSE over bound), `pcrb_rmse_m`, `pcrb_m`, `pcrb_samples`,
+`pcrb_runs` in summary.json, a column of tables.txt and pcrb.png. The stored rows keep only
+end-of-run metrics, so the bound costs a re-simulation: opt-in, a few runs per cell.
 """
 
 from __future__ import annotations
@@ -170,6 +177,9 @@ def tables(summary: list[dict[str, Any]]) -> str:
         f"{'range m':>9}{'bear rad':>9}{'border':>7}{'z':>8}{'p':>9}"
         f"{'collisions / h (95 %)':>24}"
     )
+    with_bound = any("pcrb_runs" in s for s in summary)
+    if with_bound:
+        head += f"{'RMSE/PCRB':>11}"
     for (config, team), rows in sorted(groups.items()):
         r0 = rows[0]
         lines.append(
@@ -184,13 +194,18 @@ def tables(summary: list[dict[str, Any]]) -> str:
                 f"{_f(s['coverage'], '.3f'):>9}{_f(s['range_rmse_m'], '.2f'):>9}"
                 f"{_f(s['bearing_rmse_rad'], '.2f'):>9}{_f(s['border_collision_share'], '.2f'):>7}"
                 f"{_f(s['z'], '.2f'):>8}{_f(s['p'], '.1e'):>9}{_rate(s):>24}"
+                + (f"{_f(s.get('pcrb_ratio'), '.2f'):>11}" if with_bound else "")
             )
         lines.append("")
     return "\n".join(lines)
 
 
-def write_report(out_dir: str | Path, figures: bool = True, quiet: bool = False) -> Path:
-    """Write summary.json, tables.txt and (optionally) the figures into `out_dir`; print tables."""
+def write_report(
+    out_dir: str | Path, figures: bool = True, quiet: bool = False, pcrb_runs: int = 0,
+    pcrb_seconds: float = 60.0, pcrb_after_s: float = 20.0,
+) -> Path:  # fmt: skip
+    """Write summary.json, tables.txt and (optionally) the figures into `out_dir`; print tables.
+    `pcrb_runs` > 0 adds the localization error over the PCRB (see the module docstring)."""
     out = Path(out_dir)
     store = ResultStore(out, create=False)
     try:
@@ -203,6 +218,8 @@ def write_report(out_dir: str | Path, figures: bool = True, quiet: bool = False)
         raise ResultsError(f"{out}: the results database holds no finished runs yet")
     compare = _comparisons(spec, {r["variant"] for r in rows})
     summary = summarise(rows, compare)
+    if pcrb_runs > 0:
+        add_bound_ratios(summary, rows, pcrb_runs, pcrb_seconds, pcrb_after_s, quiet)
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=1, allow_nan=False))
     text = tables(summary)
     (out / TABLES_FILE).write_text(text)
@@ -215,6 +232,39 @@ def write_report(out_dir: str | Path, figures: bool = True, quiet: bool = False)
     if not quiet:
         print(f"wrote {out / SUMMARY_FILE} and {out / TABLES_FILE}")
     return out / SUMMARY_FILE
+
+
+def add_bound_ratios(
+    summary: list[dict[str, Any]], rows: list[dict[str, Any]], n_runs: int, seconds: float,
+    after_s: float, quiet: bool = True,
+) -> None:  # fmt: skip
+    """Add `pcrb_*` to every summary row of a Brain cell from its first `n_runs` stored runs."""
+    import sys
+
+    from sitl_harness.batch.pcrb import cell_bound_ratio
+    from sitl_harness.batch.simulator import cell_from_resolved
+
+    cells: dict[tuple[str, int, int], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        cells[(r["variant"], r["config"], r["team_size"])].append(r)
+    for i, s in enumerate(summary):
+        runs = sorted(cells[(s["variant"], s["config"], s["team_size"])], key=lambda r: r["run"])
+        cell = cell_from_resolved(json.loads(runs[0]["params"]))
+        if cell.decider != "brain":  # the oracle's estimates are the truth
+            continue
+        if not quiet:
+            print(
+                f"PCRB {i + 1}/{len(summary)}: {s['variant']}, config {s['config']}, "
+                f"{s['team_size']} MAVs", file=sys.stderr, flush=True,
+            )  # fmt: skip
+        chosen = runs[:n_runs]
+        res = cell_bound_ratio(cell, [r["seed"] for r in chosen], seconds, after_s)
+        finite = res.samples > 0 and math.isfinite(res.ratio)
+        s.update(
+            pcrb_runs=len(chosen), pcrb_samples=res.samples,
+            pcrb_rmse_m=res.rmse_m if finite else None, pcrb_m=res.pcrb_m if finite else None,
+            pcrb_ratio=res.ratio if finite else None,
+        )  # fmt: skip
 
 
 def _comparisons(spec: dict[str, Any] | None, variants: set[str]) -> dict[str, str | None]:
@@ -248,6 +298,7 @@ def write_figures(
         "noise_case_studies": _noise_case_studies(out, summary),
         "trajectories": _trajectories(out, rows, summary),
         "team_size": _team_size(out, rows),
+        "pcrb": _bound_ratios(out, summary),
     }
     for name, path in paths.items():
         if path is None:
@@ -297,6 +348,38 @@ def _flight_time_bars(out: Path, summary: list[dict[str, Any]]) -> Path | None:
     fig.suptitle("Mean flight time until collision (95 % interval), per configuration")
     fig.tight_layout()
     path = out / "flight_time_bars.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _bound_ratios(out: Path, summary: list[dict[str, Any]]) -> Path | None:
+    """Localization RMSE over the PCRB per cell, a bar per variant (`--pcrb` reports only)."""
+    rated = [s for s in summary if s.get("pcrb_ratio") is not None]
+    if not rated:
+        return None
+    import matplotlib.pyplot as plt
+
+    cells = sorted({(s["config"], s["team_size"]) for s in rated})
+    variants = list(dict.fromkeys(s["variant"] for s in rated))
+    width = 0.8 / len(variants)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(cells) * len(variants) ** 0.5 + 3), 4))
+    for k, v in enumerate(variants):
+        by_cell = {
+            (s["config"], s["team_size"]): s["pcrb_ratio"] for s in rated if s["variant"] == v
+        }
+        xs = [
+            i + (k - (len(variants) - 1) / 2) * width for i, c in enumerate(cells) if c in by_cell
+        ]
+        ax.bar(xs, [by_cell[c] for c in cells if c in by_cell], width, label=v)
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.axhline(1.5, color="k", lw=0.8, ls="--", label="1.5x (the issue's target)")
+    ax.set_xticks(range(len(cells)), [f"config {c}, {m} MAVs" for c, m in cells], fontsize=8)
+    ax.set_ylabel("localization RMSE / PCRB")
+    ax.set_title("Localization error over the posterior Cramer-Rao bound, after convergence")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "pcrb.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

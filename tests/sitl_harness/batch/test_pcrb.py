@@ -57,3 +57,51 @@ def test_bound_is_below_every_filters_error(measure):
         rmse = np.sqrt(np.mean(np.concatenate(errs[pair]) ** 2))
         bound = np.sqrt(np.mean(np.concatenate(bounds[pair]) ** 2))
         assert 0 < bound < rmse, (pair, bound, rmse)
+
+
+SMALL_CAMPAIGN = """
+[campaign]
+name = "bound_check"
+seed = 5
+runs = 2
+team_sizes = [2]
+[[configs]]
+id = 4
+arena_side_m = 4.0
+diameter_m = 0.1
+[defaults]
+sim = { duration_s = 15.0 }
+[variants.rssi]
+[variants.uwb]
+channel = { measure = "uwb" }
+"""
+
+
+def test_campaign_report_adds_the_bound_ratio_of_every_cell(tmp_path):
+    """`campaign report --pcrb N`: each cell with estimates gets RMSE/PCRB from its first N runs
+    (re-flown from their stored seeds: the same as computing it directly), a column and a PNG."""
+    import json
+
+    from sitl_harness.batch.campaign import run_campaign
+    from sitl_harness.batch.campaign_file import load_campaign
+    from sitl_harness.batch.pcrb import cell_bound_ratio
+    from sitl_harness.batch.report import _bound_ratios
+    from swarmlink.cli import main
+
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL_CAMPAIGN)
+    campaign = load_campaign(path)
+    out = tmp_path / "tiny"
+    run_campaign(campaign, out, jobs=1, quiet=True)
+    argv = ["campaign", "report", str(out), "--no-figures", "--pcrb", "1", "--pcrb-seconds", "15"]
+    assert main([*argv, "--pcrb-after", "5"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary) == 2 and all(s["pcrb_runs"] == 1 for s in summary)
+    task = next(t for t in campaign.tasks if t.variant == "rssi")
+    direct = cell_bound_ratio(task.cell, list(task.seeds[:1]), 15.0, 5.0)
+    row = next(s for s in summary if s["variant"] == "rssi")
+    assert row["pcrb_ratio"] == pytest.approx(direct.ratio, rel=1e-12)
+    assert row["pcrb_ratio"] > 1.0  # a filter does not beat the bound on RSSI
+    assert "RMSE/PCRB" in (out / "tables.txt").read_text()
+    assert _bound_ratios(tmp_path, summary).stat().st_size > 10_000  # pcrb.png
+    assert main([*argv, "--pcrb-after", "30"]) == 2  # nothing left to compare: refused
