@@ -15,8 +15,10 @@ The file (see configs/campaigns/paper.toml for a documented example)::
                      (every combination becomes a variant: `sitl_harness.batch.sweep`)
 
 `sim` keys are `batch.SimParams` fields, `channel` keys `channel.ChannelParams` fields, `brain`
-keys `BrainParams` fields (nested tables for nested parameter groups). Unknown keys and bad values
-fail with a message naming every one of them (`companion.configfile`). A run's seed depends on
+keys `BrainParams` fields (nested tables for nested parameter groups) and `method`, the named
+method they override (`companion.core.methods`: "swarmlink" unless the table says "paper").
+Unknown keys and bad values fail with a message naming every one of them
+(`companion.configfile`). A run's seed depends on
 (campaign seed, configuration, team size, run index) but not on the variant, so variants are
 compared on the same noise.
 """

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
 from companion.core.cones import ConeParams
+from companion.core.methods import DEFAULT_METHOD, with_method
 from companion.core.task import Arena, TaskParams
 from ground.metrics import SquareArena, run_metrics, segment_min_distance_m
 from sitl_harness import dynamics, layouts
@@ -116,7 +117,7 @@ class Cell:
     avoidance: bool = True
     sim: SimParams = field(default_factory=SimParams)
     channel: ChannelParams = field(default_factory=ChannelParams)
-    brain: dict[str, Any] = field(default_factory=dict)  #: BrainParams overrides
+    brain: dict[str, Any] = field(default_factory=dict)  #: method + BrainParams overrides
 
     def __post_init__(self) -> None:
         if not 1 <= self.team_size <= MAX_TEAM_SIZE:
@@ -228,35 +229,23 @@ def validate_brain_overrides(cell: Cell) -> None:
 
 def brain_params(cell: Cell) -> BrainParams:
     """The Brain's parameters for a cell: paper defaults, the cell's arena and MAV radius (cones
-    use r = diameter / 2), then the cell's `brain` overrides (nested tables for nested groups,
-    e.g. `{"task": {"policy": "combined"}, "cones": {"kappa_alpha": 2.0}}`)."""
+    use r = diameter / 2), then the cell's `brain` table: its `method` (`companion.core.methods`,
+    default "swarmlink"; "paper" flies the paper's method bit for bit) and its other keys as
+    explicit overrides on top (nested tables for nested groups, e.g.
+    `{"method": "paper", "task": {"policy": "combined"}, "cones": {"kappa_alpha": 2.0}}`)."""
     base = BrainParams(
         cones=ConeParams(radius_m=cell.diameter_m / 2),
         task=TaskParams(arena=Arena.square(cell.arena_side_m)),
         n_slots=cell.team_size,
     )
-    return _override(base, cell.brain, "brain")
-
-
-def _override(obj: Any, values: dict[str, Any], where: str) -> Any:
-    """`dataclasses.replace` recursively; unknown keys raise ParameterError naming them."""
-    if not isinstance(values, dict):
-        raise ParameterError(f"{where} must be a table of parameters, got {values!r}")
-    names = {f.name for f in dataclasses.fields(obj)}
-    changes = {}
-    for key, value in values.items():
-        if key not in names:
-            known = ", ".join(sorted(names))
-            raise ParameterError(f"{where}: unknown key {key!r} (known: {known})")
-        current = getattr(obj, key)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            changes[key] = _override(current, value, f"{where}.{key}")
-        else:
-            changes[key] = tuple(value) if isinstance(value, list) else value
+    if not isinstance(cell.brain, dict):
+        raise ParameterError(f"brain must be a table of parameters, got {cell.brain!r}")
+    values = dict(cell.brain)
+    method = values.pop("method", DEFAULT_METHOD)
     try:
-        return dataclasses.replace(obj, **changes)
-    except (TypeError, ValueError) as exc:
-        raise ParameterError(f"{where}: {exc}") from exc
+        return with_method(base, method, values, "brain")
+    except ValueError as exc:
+        raise ParameterError(str(exc)) from exc
 
 
 class BrainDecider:

@@ -121,7 +121,7 @@ def test_eight_hypotheses_avoid_far_more_collisions_in_the_room_task(
     for k in (1, 8):
         cell = Cell(
             arena_side_m=4.0, diameter_m=0.5, team_size=3, sim=SimParams(duration_s=40.0),
-            channel=ChannelParams(measure=measure), brain={"hypotheses": k},
+            channel=ChannelParams(measure=measure), brain={"method": "paper", "hypotheses": k},
         )  # fmt: skip
         runs = simulate(cell, list(range(30)))
         collided[k] = sum(m["collided"] for m in runs)

@@ -31,8 +31,8 @@ def test_turning_drones_no_longer_collide_with_the_yaw_rate_model():
     seeds = list(range(101, 107))
     runs = {}
     for model in (False, True):
-        cell = Cell(4.0, 0.5, 3, sim=sim, channel=uwb,
-                    brain={"hypotheses": 8, "yaw_rate_model": model})  # fmt: skip
+        brain = {"method": "paper", "hypotheses": 8, "yaw_rate_model": model}
+        cell = Cell(4.0, 0.5, 3, sim=sim, channel=uwb, brain=brain)
         runs[model] = simulate(cell, seeds)
     assert sum(m["collided"] for m in runs[False]) >= 4
     assert not any(m["collided"] for m in runs[True])

@@ -114,7 +114,7 @@ def test_bad_cells_refused():
 # Recorded with the simulator before the ArduPilot-fitted dynamics existed (commit 7673f65):
 # (seed, flight time, bearing RMSE, decisions) for config 11 with 3 MAVs and a 2 m arena of
 # 0.3 m MAVs with 2, 60 s. `dynamics = "paper"` must give them bit for bit (rounded to 1e-9 for
-# printing only), and configs/campaigns/paper.toml must choose it.
+# printing only) with `method = "paper"`, and configs/campaigns/paper.toml must choose both.
 PAPER_GOLDEN = {
     (4.0, 0.5, 3): [
         (1, 60.0, 0.872102512, 1803),
@@ -138,7 +138,8 @@ PAPER_GOLDEN = {
 @pytest.mark.parametrize("key", list(PAPER_GOLDEN))
 def test_paper_dynamics_reproduce_the_recorded_paper_runs(key):
     side, diameter, n = key
-    cell = Cell(side, diameter, n, sim=SimParams(duration_s=60.0, dynamics="paper"))
+    sim = SimParams(duration_s=60.0, dynamics="paper")
+    cell = Cell(side, diameter, n, sim=sim, brain={"method": "paper"})
     got = [
         (
             m["seed"],
@@ -159,6 +160,7 @@ def test_paper_campaign_flies_the_paper_dynamics_and_the_default_is_ardupilots()
     root = Path(__file__).resolve().parents[3]
     paper = load_campaign(root / "configs" / "campaigns" / "paper.toml")
     assert {t.cell.sim.dynamics for t in paper.tasks} == {"paper"}
+    assert {t.cell.brain["method"] for t in paper.tasks} == {"paper"}
     assert SimParams().dynamics == "ardupilot"
     with pytest.raises(ParameterError, match="dynamics"):
         SimParams(dynamics="px5")
@@ -207,3 +209,21 @@ def test_turning_campaign_pairs_every_rate_with_and_without_the_yaw_rate_model()
         base = cells[name.removesuffix("_yaw_rate")]
         assert cell.sim.yaw_rate_radps == base.sim.yaw_rate_radps
         assert brain_params(cell).yaw_rate_model == name.endswith("_yaw_rate")
+
+
+def test_a_cells_method_defaults_to_swarmlink_and_paper_means_the_papers_params():
+    from companion.core.brain import BrainParams
+    from companion.core.cones import ConeParams
+    from companion.core.methods import DEFAULT_METHOD, with_method
+    from companion.core.task import Arena, TaskParams
+
+    base = BrainParams(
+        cones=ConeParams(radius_m=0.25), task=TaskParams(arena=Arena.square(3.0)), n_slots=2
+    )
+    assert brain_params(Cell(3.0, 0.5, 2, brain={"method": "paper"})) == base
+    assert brain_params(Cell(3.0, 0.5, 2)) == with_method(base, DEFAULT_METHOD)
+    assert brain_params(Cell(3.0, 0.5, 2)) != base
+    # explicit keys go over the method
+    assert brain_params(Cell(3.0, 0.5, 2, brain={"hypotheses": 3})).hypotheses == 3
+    with pytest.raises(ParameterError, match="unknown method 'orca'.*known: paper"):
+        brain_params(Cell(3.0, 0.5, 2, brain={"method": "orca"}))

@@ -150,7 +150,8 @@ def test_brain_and_sim_grids_and_their_names(tmp_path):
     )
     assert len(variants) == 4 and all(len(t.runs) == 2 and t.team_size == 2 for t in campaign.tasks)
     last = [t for t in campaign.tasks if t.variant == variants[-1]][0]
-    assert last.cell.brain == {"hypotheses": 4, "task": {"policy": "combined"}}
+    # the sweep file's [defaults] say the paper's method; the grid's keys go over it
+    assert last.cell.brain == {"method": "paper", "hypotheses": 4, "task": {"policy": "combined"}}
 
 
 @pytest.mark.parametrize(

@@ -24,7 +24,7 @@ def test_oracle_with_three_drones_never_collides(brain):
 
 def test_the_same_rule_on_estimates_collides_where_the_oracle_does_not():
     # the paper's filter (RSSI, one hypothesis) in the same cell: collisions are the estimate's
-    cell = Cell(**CONFIG_11, sim=SIM)
+    cell = Cell(**CONFIG_11, sim=SIM, brain={"method": "paper"})
     assert sum(m["collided"] for m in simulate(cell, SEEDS)) >= 2
 
 
