@@ -25,6 +25,7 @@ from pydantic import (
 )
 
 from companion import configfile
+from companion.core.methods import DEFAULT_METHOD, METHODS, method_overrides
 from companion.core.sanity import SanityLimits
 from companion.errors import ConfigError
 from companion.keys import load_swarm_keys
@@ -248,7 +249,12 @@ class FlightConfig(_Section):
 
 
 class EkfConfig(_Section):
-    """Relative-localization filter (paper sec. 3.3, eq. 3, 6, 7); defaults are the paper's."""
+    """Relative-localization filter (paper sec. 3.3, eq. 3, 6, 7); defaults are the paper's.
+
+    As in [cones] and [task]: a key the file leaves unset takes the value of `task.method`
+    where the method sets it (`companion.core.methods`), the paper's value below otherwise; a
+    key set in the file always wins over the method.
+    """
 
     rssi_at_1m_dbm: float = Field(-63.0, ge=-120, le=20, description="P_n of eq. 3")
     path_loss_exponent: float = Field(2.0, ge=1.0, le=8.0, description="gamma_l of eq. 3")
@@ -280,10 +286,15 @@ class EkfConfig(_Section):
         ge=1,
         le=16,
         description="EKFs per neighbour, started around the first guess; the best-fitting one is "
-        "the estimate (1: the paper's single filter)",
+        "the estimate (default: from the method; 1 = the paper's single filter)",
     )
     hypothesis_memory_s: float = Field(
         5.0, gt=0, le=600, description="how long a hypothesis' range fit counts (fading)"
+    )
+    yaw_rate_model: bool = Field(
+        False,
+        description="predict with the autopilot's yaw rate (the own body frame turns) instead "
+        "of the paper's constant headings (default: from the method; false = the paper)",
     )
 
 
@@ -321,12 +332,24 @@ class ConesConfig(_Section):
 class TaskConfig(_Section):
     """The room task (paper sec. 5.1): fly at nominal speed, M1 wall rule over M2 cones."""
 
+    method: str = Field(
+        DEFAULT_METHOD,
+        description="the named avoidance method (companion.core.methods) whose settings the "
+        'Brain keys left unset take: "swarmlink" (default) or "paper" (the paper\'s exactly)',
+    )
     nominal_speed_mps: float = Field(0.5, gt=0, le=10)
     safe_distance_m: float = Field(0.25, ge=0, le=100, description="d_safe of rule M1")
-    policy: Literal["paper", "combined", "orca"] = "paper"
+    policy: Literal["paper", "combined", "orca"] = Field(
+        "paper", description='decision rule (default: from the method; "paper" = sec. 5.1)'
+    )
     avoidance: bool = Field(
         True, description="false: estimate neighbours but never steer away (a baseline)"
     )
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, value: str) -> str:
+        return _accepted(value, method_overrides, ValueError)
 
 
 class ArenaConfig(_Section):
@@ -442,51 +465,20 @@ class CompanionConfig(_Section):
         return self.radio.spec.replace("{swarm}", self.swarm).replace("{node}", str(self.node_id))
 
     def brain_params(self) -> Any:
-        """The `companion.core.brain.BrainParams` these settings describe (imports the core)."""
-        from companion.core.brain import BrainParams
-        from companion.core.cones import ConeParams
-        from companion.core.models import (
-            Models,
-            OwnStateModel,
-            ProcessModel,
-            RssiModel,
-            UwbRangeModel,
-        )
-        from companion.core.task import Arena, TaskParams
+        """The `companion.core.brain.BrainParams` these settings describe (imports the core).
 
-        e, c, t = self.ekf, self.cones, self.task
-        models = Models(
-            process=ProcessModel(
-                sigma_qp=e.q_position, sigma_qv=e.q_velocity, sigma_qpsi=e.q_yaw,
-                sigma_qz=e.q_height,
-            ),
-            own=OwnStateModel(
-                sigma_v_mps=e.sigma_velocity_mps, sigma_psi_rad=e.sigma_yaw_rad,
-                sigma_z_m=e.sigma_height_m,
-            ),
-            rssi=RssiModel(
-                pn_dbm=e.rssi_at_1m_dbm, gamma=e.path_loss_exponent, sigma_dbm=e.sigma_rssi_db
-            ),
-            uwb=UwbRangeModel(sigma_m=e.sigma_range_m),
-        )  # fmt: skip
-        cones = ConeParams(
-            radius_m=c.drone_radius_m, kappa_alpha=c.kappa_alpha, rho_eq_m=c.rho_eq_m,
-            alpha_eq_rad=c.alpha_eq_rad, epsilon_alpha_m=c.epsilon_alpha_m,
-            step_deg=c.search_step_deg, escape_speeds_mps=tuple(c.escape_speeds_mps),
-            max_escape_speed_mps=c.max_escape_speed_mps,
-        )  # fmt: skip
-        task = TaskParams(
-            arena=Arena(self.arena.vertices_ne_m), d_safe_m=t.safe_distance_m,
-            v_nominal_mps=t.nominal_speed_mps, policy=t.policy, avoidance=t.avoidance,
-        )  # fmt: skip
-        return BrainParams(
-            models=models, gate_chi2=e.gate_chi2, init_guess=e.init_guess,
-            init_distance_m=e.init_distance_m, init_position_sd_m=e.init_position_sd_m,
-            cones=cones, task=task, n_slots=e.max_neighbours,
-            silence_timeout_s=e.neighbour_timeout_s,
-            max_command_speed_mps=self.safety.max_speed_mps, hypotheses=e.hypotheses,
-            hypothesis_memory_s=e.hypothesis_memory_s,
-        )  # fmt: skip
+        `task.method`'s overrides apply to the paper's values of the fields left unset; every
+        field set explicitly (pydantic's `model_fields_set`) wins over the method.
+        """
+        from companion.core.brain import BrainParams
+        from companion.core.methods import override, with_method
+        from companion.core.task import Arena
+
+        everything = _brain_values(self, explicit_only=False)
+        explicit = _brain_values(self, explicit_only=True)
+        arena = {"task": {"arena": Arena(self.arena.vertices_ne_m)}}
+        base = override(override(BrainParams(), everything), arena)
+        return with_method(base, self.task.method, explicit)
 
     def log_path(self, utc_stamp: str) -> Path:
         """The flight-log path for a run started at `utc_stamp` (YYYYmmddTHHMMSSZ)."""
@@ -494,6 +486,77 @@ class CompanionConfig(_Section):
         for key, val in (("{node}", str(self.node_id)), ("{swarm}", self.swarm)):
             text = text.replace(key, val)
         return Path(text.replace("{utc}", utc_stamp))
+
+
+#: (section, key) of the config -> the BrainParams field it sets (dotted path)
+BRAIN_FIELDS: dict[tuple[str, str], str] = {
+    ("ekf", "rssi_at_1m_dbm"): "models.rssi.pn_dbm",
+    ("ekf", "path_loss_exponent"): "models.rssi.gamma",
+    ("ekf", "sigma_rssi_db"): "models.rssi.sigma_dbm",
+    ("ekf", "sigma_range_m"): "models.uwb.sigma_m",
+    ("ekf", "sigma_velocity_mps"): "models.own.sigma_v_mps",
+    ("ekf", "sigma_yaw_rad"): "models.own.sigma_psi_rad",
+    ("ekf", "sigma_height_m"): "models.own.sigma_z_m",
+    ("ekf", "q_position"): "models.process.sigma_qp",
+    ("ekf", "q_velocity"): "models.process.sigma_qv",
+    ("ekf", "q_yaw"): "models.process.sigma_qpsi",
+    ("ekf", "q_height"): "models.process.sigma_qz",
+    ("ekf", "neighbour_timeout_s"): "silence_timeout_s",
+    ("ekf", "max_neighbours"): "n_slots",
+    ("ekf", "init_guess"): "init_guess",
+    ("ekf", "init_distance_m"): "init_distance_m",
+    ("ekf", "init_position_sd_m"): "init_position_sd_m",
+    ("ekf", "gate_chi2"): "gate_chi2",
+    ("ekf", "hypotheses"): "hypotheses",
+    ("ekf", "hypothesis_memory_s"): "hypothesis_memory_s",
+    ("ekf", "yaw_rate_model"): "yaw_rate_model",
+    ("cones", "drone_radius_m"): "cones.radius_m",
+    ("cones", "kappa_alpha"): "cones.kappa_alpha",
+    ("cones", "alpha_eq_rad"): "cones.alpha_eq_rad",
+    ("cones", "rho_eq_m"): "cones.rho_eq_m",
+    ("cones", "epsilon_alpha_m"): "cones.epsilon_alpha_m",
+    ("cones", "search_step_deg"): "cones.step_deg",
+    ("cones", "escape_speeds_mps"): "cones.escape_speeds_mps",
+    ("cones", "max_escape_speed_mps"): "cones.max_escape_speed_mps",
+    ("task", "nominal_speed_mps"): "task.v_nominal_mps",
+    ("task", "safe_distance_m"): "task.d_safe_m",
+    ("task", "policy"): "task.policy",
+    ("task", "avoidance"): "task.avoidance",
+    ("safety", "max_speed_mps"): "max_command_speed_mps",
+}
+
+
+def _brain_values(cfg: CompanionConfig, explicit_only: bool) -> dict[str, Any]:
+    """BrainParams overrides (nested tables) from the config's Brain keys: all of them, or only
+    those the config set explicitly."""
+    out: dict[str, Any] = {}
+    for (section, key), path in BRAIN_FIELDS.items():
+        table = getattr(cfg, section)
+        if explicit_only and key not in table.model_fields_set:
+            continue
+        *parents, leaf = path.split(".")
+        node = out
+        for name in parents:
+            node = node.setdefault(name, {})
+        value = getattr(table, key)
+        node[leaf] = tuple(value) if isinstance(value, list | tuple) else value
+    return out
+
+
+def _method_keys() -> set[tuple[str, str]]:
+    """The config keys some named method sets (their unset-ness is part of the meaning)."""
+    paths: set[str] = set()
+
+    def walk(prefix: str, table: Mapping[str, Any]) -> None:
+        for k, v in table.items():
+            if isinstance(v, Mapping):
+                walk(f"{prefix}{k}.", v)
+            else:
+                paths.add(prefix + k)
+
+    for values in METHODS.values():
+        walk("", values)
+    return {key for key, path in BRAIN_FIELDS.items() if path in paths}
 
 
 #: where every key of a daemon configuration is documented (named in "unknown key" errors)
@@ -534,9 +597,15 @@ def to_toml(cfg: CompanionConfig) -> str:
     """The config as TOML text that `load_config` reads back to the same meaning.
 
     Paths are written absolute (relative ones taken from the current directory), so the file
-    means the same wherever it is written (`companion.configfile.dumps`).
+    means the same wherever it is written (`companion.configfile.dumps`). A key a named method
+    sets (e.g. `ekf.hypotheses`) is written only when it was set explicitly: left unset, it
+    reads back unset and keeps taking `task.method`'s value.
     """
-    return configfile.dumps(cfg)
+    data = cfg.model_dump(exclude_none=True)
+    for section, key in _method_keys():
+        if key not in getattr(cfg, section).model_fields_set:
+            data[section].pop(key, None)
+    return configfile.dumps(data)
 
 
 def write_config(cfg: CompanionConfig, path: str | Path) -> Path:

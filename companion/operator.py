@@ -134,8 +134,9 @@ class DaemonParams:
         cfg = self._get_cfg()
         new_value = param.from_float(value)
         old_value = getattr(getattr(cfg, param.section), param.field)
-        data = cfg.model_dump()
-        data[param.section][param.field] = new_value
+        # only what was set: keys left unset keep taking task.method's values (companion.config)
+        data = cfg.model_dump(exclude_unset=True)
+        data.setdefault(param.section, {})[param.field] = new_value
         try:
             new_cfg = CompanionConfig.model_validate(data)
         except ValueError as exc:  # pydantic's ValidationError is a ValueError

@@ -172,7 +172,8 @@ def test_brain_params_follow_the_config():
     assert bp.max_command_speed_mps == 1.8
     assert bp.task.arena.area_m2 == pytest.approx(40.0)
     assert (bp.hypotheses, bp.hypothesis_memory_s) == (8, 3.0)
-    assert drone_config(1).brain_params().hypotheses == 1  # the paper's one filter by default
+    # the paper's one filter with the paper's method
+    assert drone_config(1, task={"method": "paper"}).brain_params().hypotheses == 1
     assert set(bp.task.arena.vertices_ne_m) == {(-5, 0), (-5, 4), (5, 4), (5, 0)}
 
 
@@ -312,6 +313,7 @@ def test_any_accepted_config_dumps_and_loads_back_equal(key_files, tmp_path_fact
     )
     text = to_toml(cfg)
     assert parse_config(tomllib.loads(text)) == cfg
+    assert parse_config(tomllib.loads(text)).brain_params() == cfg.brain_params()
     path = tmp_path_factory.mktemp("rt") / "drone.toml"
     assert load_config(write_config(cfg, path)) == cfg
 
@@ -346,3 +348,62 @@ def test_every_problem_is_reported_with_file_and_field(tmp_path):
     assert msg.startswith(f"{bad}: 4 problem(s) in the configuration:")
     for field in ("node_id:", "rates.radio_hz:", "ekf.hypotheses:", "ekf.nope: unknown key"):
         assert f"\n  {field}" in msg, (field, msg)
+
+
+def test_method_paper_and_nothing_else_is_the_papers_brain_params():
+    from companion.core.brain import BrainParams
+    from companion.core.cones import ConeParams
+    from companion.core.task import Arena, TaskParams
+
+    cfg = drone_config(1, task={"method": "paper"})
+    # the dataclass defaults (the paper's method), with only what describes this deployment
+    # (drone radius, arena, filter slots) from the config
+    paper = BrainParams(
+        cones=ConeParams(radius_m=cfg.cones.drone_radius_m),
+        task=TaskParams(arena=Arena(cfg.arena.vertices_ne_m)),
+        n_slots=cfg.ekf.max_neighbours,
+    )
+    assert cfg.brain_params() == paper
+
+
+def test_the_default_method_fills_unset_keys_and_explicit_keys_win(tmp_path):
+    from companion.core.methods import DEFAULT_METHOD, METHODS, with_method
+
+    default = drone_config(1).brain_params()
+    paper = drone_config(1, task={"method": "paper"}).brain_params()
+    assert drone_config(1).task.method == DEFAULT_METHOD
+    assert default == with_method(paper, DEFAULT_METHOD) != paper
+    assert default.hypotheses == METHODS[DEFAULT_METHOD]["hypotheses"] > 1
+    # an explicit key wins over the method, from a dict or from a file; the rest stays
+    one = drone_config(1, ekf={"hypotheses": 1}).brain_params()
+    assert one.hypotheses == 1 and one.task.policy == default.task.policy
+    text = 'node_id = 1\n[ekf]\nhypotheses = 1\n[task]\npolicy = "paper"\n'
+    from_file = _load_toml(tmp_path, text).brain_params()
+    assert (from_file.hypotheses, from_file.task.policy) == (1, "paper")
+    assert from_file.yaw_rate_model == default.yaw_rate_model
+    # and "paper" with explicit keys is the paper plus exactly those keys
+    more = drone_config(1, task={"method": "paper"}, ekf={"yaw_rate_model": True}).brain_params()
+    assert more == dataclasses.replace(paper, yaw_rate_model=True)
+    with pytest.raises(ConfigError, match=r"task\.method.*unknown method 'fast'.*paper"):
+        drone_config(1, task={"method": "fast"})
+
+
+def test_written_configs_keep_the_method_deciding_what_was_left_unset(tmp_path):
+    from companion.operator import DaemonParams
+
+    cfg = drone_config(1, ekf={"sigma_rssi_db": 4.0})
+    back = load_config(write_config(cfg, tmp_path / "d.toml"))
+    assert back.brain_params() == cfg.brain_params()
+    assert "hypotheses" not in back.ekf.model_fields_set
+    text = (tmp_path / "d.toml").read_text()
+    assert "hypotheses =" not in text and 'method = "swarmlink"' in text
+    # a parameter set from the ground station changes that key, not the method's others
+    applied = []
+    params = DaemonParams(lambda: cfg, lambda new, *rest: applied.append(new))
+    params.set("SWL_SPEED", 0.4, "test")
+    (new,) = applied
+    assert new.task.nominal_speed_mps == pytest.approx(0.4)
+    want = dataclasses.replace(
+        cfg.brain_params(), task=dataclasses.replace(cfg.brain_params().task, v_nominal_mps=0.4)
+    )
+    assert new.brain_params() == want
