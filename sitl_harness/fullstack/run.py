@@ -465,6 +465,7 @@ class SwarmRun:
             },
             "cones": {"drone_radius_m": sc.diameter_m / 2},
             "task": {
+                "method": sc.method,
                 "nominal_speed_mps": sc.nominal_speed_mps,
                 "safe_distance_m": sc.safe_distance_m,
                 "avoidance": sc.avoidance,

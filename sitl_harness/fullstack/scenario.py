@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from companion import configfile
+from companion.core.methods import DEFAULT_METHOD, method_overrides
 from sitl_harness.errors import ScenarioError
 
 __all__ = [
@@ -93,6 +94,10 @@ class Scenario(_Section):
     autopilot: Literal["builtin", "ardupilot", "px4"] = "builtin"
     radio: Literal["rssi", "uwb"] = "rssi"
     seed: int = Field(0, ge=0, lt=2**32)
+    method: str = Field(
+        DEFAULT_METHOD,
+        description="every daemon's task.method (companion.core.methods): swarmlink | paper",
+    )
     avoidance: bool = Field(
         True, description="False: neighbours are estimated but never avoided: wall rule only"
     )
@@ -120,6 +125,12 @@ class Scenario(_Section):
         default_factory=dict,
         description="extra keys merged into every daemon config (companion.config sections)",
     )
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, value: str) -> str:
+        method_overrides(value)  # ValueError naming the known methods
+        return value
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:

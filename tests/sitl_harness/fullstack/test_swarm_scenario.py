@@ -232,3 +232,30 @@ def test_every_problem_is_named_with_the_file(tmp_path):
     assert text.startswith(f"{path}: 3 problem(s) in the scenario:"), text
     for field in ("drones:", "radio:", "vehicle.rate_hz:"):
         assert f"\n  {field}" in text, (field, text)
+
+
+def test_every_daemon_flies_the_scenarios_method(tmp_path):
+    from companion.config import load_config, write_config
+    from companion.core.methods import DEFAULT_METHOD
+
+    assert Scenario().method == DEFAULT_METHOD
+    ctx = LaunchContext("sim", "tcp/127.0.0.1:7447", tmp_path)
+    launcher = BuiltinLauncher(ctx, [15000, 15001])
+    brains = {}
+    for argv in ([], ["--set", 'method="paper"'], ["--no-avoidance"]):
+        sc = scenario_from_args(_args("--drones", "2", *argv))
+        out = tmp_path / str(len(brains))
+        out.mkdir()
+        run = SwarmRun(sc, out, stream=io.StringIO())
+        run._write_keys()
+        (slot,) = run.slots[:1]
+        cfg = load_config(write_config(run.daemon_config(slot, launcher, ctx.zenoh_endpoint),
+                                       tmp_path / f"d{len(brains)}.toml"))  # fmt: skip
+        assert cfg.task.method == sc.method
+        brains[" ".join(argv) or "default"] = cfg.brain_params()
+    default, paper, blind = brains.values()
+    assert default != paper and paper.hypotheses == 1 and paper.task.policy == "paper"
+    # --no-avoidance keeps the default method, without the cones
+    assert not blind.task.avoidance and blind.hypotheses == default.hypotheses
+    with pytest.raises(ScenarioError, match="unknown method 'papers'.*known: paper, swarmlink"):
+        scenario_from_args(_args("--set", 'method="papers"'))
