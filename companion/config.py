@@ -223,6 +223,11 @@ class SanityConfig(_Section):
         _SANITY_DEFAULTS["max_range_m"], gt=0, le=100_000,
         description="a measured range beyond this (or negative) is refused",
     )  # fmt: skip
+    max_abs_yaw_rate_radps: float = Field(
+        _SANITY_DEFAULTS["max_abs_yaw_rate_radps"], gt=0, le=1000,
+        description="an own yaw rate (the autopilot's, rad/s) faster than this either way is "
+        "refused",
+    )  # fmt: skip
 
     @model_validator(mode="after")
     def _ordered(self) -> SanityConfig:

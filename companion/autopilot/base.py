@@ -100,6 +100,7 @@ def state_sample(
     range_m: float | None,
     range_t_s: float,
     origin_ne_m: tuple[float, float],
+    yaw_rate_radps: float = 0.0,
     armed: bool,
     mode: str,
     guided: bool,
@@ -123,6 +124,7 @@ def state_sample(
         height_m=height,
         north_m=north + origin_ne_m[0],
         east_m=east + origin_ne_m[1],
+        yaw_rate_radps=yaw_rate_radps,
     )
     return AutopilotState(
         t_s=t_s,
@@ -464,6 +466,7 @@ class Autopilot(abc.ABC):
         range_t_s: float,
         flavour: str,
         landed: str = "unknown",
+        yaw_rate_radps: float = 0.0,
     ) -> None:
         """A new own-state sample: becomes `latest` and goes to every `states()` reader."""
         self._streaming = True
@@ -476,6 +479,7 @@ class Autopilot(abc.ABC):
             range_m=range_m,
             range_t_s=range_t_s,
             origin_ne_m=self.origin_ne_m,
+            yaw_rate_radps=yaw_rate_radps,
             armed=self.armed,
             mode=mode,
             guided=self._is_guided(mode),

@@ -104,6 +104,7 @@ class MavlinkAutopilot(Autopilot):
         self._base_mode = 0
         self._custom_mode = 0
         self._yaw_rad: float | None = None
+        self._yaw_rate_radps = 0.0  #: ATTITUDE.yawspeed (body z rate: the yaw rate when level)
         self._local: Any = None
         self._gpi: Any = None
         self._range_m: float | None = None
@@ -317,6 +318,7 @@ class MavlinkAutopilot(Autopilot):
                 self._start_configure()
             self._boot_ms = msg.time_boot_ms
             self._yaw_rad = msg.yaw
+            self._yaw_rate_radps = msg.yawspeed
         elif kind == "LOCAL_POSITION_NED":
             last = self._local
             if last is not None and last.time_boot_ms - 1000 < msg.time_boot_ms < last.time_boot_ms:
@@ -364,6 +366,7 @@ class MavlinkAutopilot(Autopilot):
     def _on_link_down(self) -> None:
         self._local = None  # a new vehicle must report its own state before we trust it
         self._yaw_rad = None
+        self._yaw_rate_radps = 0.0
         self._landed = "unknown"
 
     def _is_guided(self, mode: str) -> bool:
@@ -381,6 +384,7 @@ class MavlinkAutopilot(Autopilot):
             range_t_s=self._range_t,
             flavour=self.flavour or "",
             landed=self._landed,
+            yaw_rate_radps=self._yaw_rate_radps,
         )
 
     # -- sending ----------------------------------------------------------------------------

@@ -72,6 +72,7 @@ class MavsdkAutopilot(Autopilot):
         self._rates: asyncio.Task[None] | None = None  # blocking MAVSDK calls: never cancelled
         self._pv: Any = None
         self._yaw_rad: float | None = None
+        self._yaw_rate_radps = 0.0  #: AngularVelocityBody.yaw_rad_s (from ATTITUDE)
         self._armed = False
         self._mode = "UNKNOWN"
         self._range_m: float | None = None
@@ -202,6 +203,7 @@ class MavsdkAutopilot(Autopilot):
         for stream, handler in (
             (tel.subscribe_position_velocity_ned(), self._on_pv),
             (tel.subscribe_attitude_euler(), self._on_attitude),
+            (tel.subscribe_attitude_angular_velocity_body(), self._on_rates),
             (tel.subscribe_armed(), self._on_armed),
             (tel.subscribe_flight_mode(), self._on_mode),
             (tel.subscribe_distance_sensor(), self._on_range),
@@ -243,6 +245,10 @@ class MavsdkAutopilot(Autopilot):
         self._heard()
         self._yaw_rad = math.radians(att.yaw_deg)
 
+    def _on_rates(self, rates: Any) -> None:
+        # from the vehicle's ATTITUDE; a NaN there is refused by the daemon's sanity check
+        self._yaw_rate_radps = float(rates.yaw_rad_s)
+
     def _on_armed(self, armed: bool) -> None:
         self._armed = bool(armed)
         self._refresh_status()
@@ -273,6 +279,7 @@ class MavsdkAutopilot(Autopilot):
             range_t_s=self._range_t,
             flavour="px4",
             landed=self._landed,
+            yaw_rate_radps=self._yaw_rate_radps,
         )
 
     def _on_link_up(self) -> None:
@@ -282,6 +289,7 @@ class MavsdkAutopilot(Autopilot):
     def _on_link_down(self) -> None:
         self._pv = None
         self._yaw_rad = None
+        self._yaw_rate_radps = 0.0
         self._landed = "unknown"
 
     async def _setpoint_hold_loop(self) -> None:

@@ -670,9 +670,11 @@ class Brain:
                 f"Brain {self.own_id}: own state at t = {t_s} has non-finite "
                 f"{', '.join(bad) or 't_s'}; not stepping (fix the autopilot state source)"
             )
+        rate = own.yaw_rate_radps if p.yaw_rate_model else None
         own_a = OwnArrays(
-            own.vx_body_mps, own.vy_body_mps, own.yaw_rad, own.height_m, own.north_m, own.east_m
-        )
+            own.vx_body_mps, own.vy_body_mps, own.yaw_rad, own.height_m, own.north_m, own.east_m,
+            rate,
+        )  # fmt: skip
         state, freed_mask = expire(p, self.state, t_s)
         by_slot = {s: i for i, s in self._slot_of.items()}
         freed_ids = tuple(by_slot[s] for s in np.flatnonzero(freed_mask))
@@ -768,7 +770,9 @@ def _compiled_glue(params: BrainParams):
     return brain_glue if brain_glue.supported(params) else None
 
 
-_OWN_FIELDS = ("vx_body_mps", "vy_body_mps", "yaw_rad", "height_m", "north_m", "east_m")
+_OWN_FIELDS = (
+    "vx_body_mps", "vy_body_mps", "yaw_rad", "height_m", "north_m", "east_m", "yaw_rate_radps",
+)  # fmt: skip
 
 
 def _finite_reception(r: Reception) -> bool:

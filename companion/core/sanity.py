@@ -32,8 +32,9 @@ __all__ = [
 #: what a code means: index 0 is plausible, the others name the first check that failed
 REASONS = (
     "ok", "not_finite", "speed", "height", "yaw", "position", "time_backwards", "rssi", "range",
+    "yaw_rate",
 )  # fmt: skip
-_NOT_FINITE, _SPEED, _HEIGHT, _YAW, _POSITION, _BACKWARDS, _RSSI, _RANGE = range(1, 9)
+_NOT_FINITE, _SPEED, _HEIGHT, _YAW, _POSITION, _BACKWARDS, _RSSI, _RANGE, _YAW_RATE = range(1, 10)
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,7 +44,8 @@ class SanityLimits:
     The defaults are wide on purpose (a refusal stops the drone from using its own state):
     30 m/s horizontally, heights from 10 m below the take-off point (a slope, baro drift) to
     500 m, a yaw within one turn (2 pi) of north either way, 100 km from the arena origin; an RSSI
-    from -130 to +20 dBm and a range from 0 to 1 km.
+    from -130 to +20 dBm and a range from 0 to 1 km; an own yaw rate up to 20 rad/s (about 1150
+    deg/s, beyond a racing quad's flips; a camera drone's yaw controller stays under 3 rad/s).
     """
 
     max_speed_mps: float = 30.0
@@ -54,9 +56,11 @@ class SanityLimits:
     min_rssi_dbm: float = -130.0
     max_rssi_dbm: float = 20.0
     max_range_m: float = 1000.0
+    max_abs_yaw_rate_radps: float = 20.0
 
     def __post_init__(self) -> None:
-        values = (self.max_speed_mps, self.max_abs_yaw_rad, self.max_abs_position_m)
+        values = (self.max_speed_mps, self.max_abs_yaw_rad, self.max_abs_position_m,
+                  self.max_abs_yaw_rate_radps)  # fmt: skip
         ordered = self.max_height_m > self.min_height_m and self.max_rssi_dbm > self.min_rssi_dbm
         if not (all(v > 0 for v in (*values, self.max_range_m)) and ordered):
             raise ValueError(f"sanity limits must be positive and ordered: {self}")
@@ -80,6 +84,7 @@ def own_state_codes(
     t_s: ArrayLike,
     last_t_s: ArrayLike = -np.inf,
     limits: SanityLimits = SanityLimits(),
+    yaw_rate_radps: ArrayLike = 0.0,
 ) -> NDArray[np.int8]:
     """A code per own-state sample (index into REASONS; 0 = plausible); arrays broadcast.
 
@@ -87,14 +92,15 @@ def own_state_codes(
     time (equal is a repeat, accepted). NaN or infinite fields, or a NaN `t_s`, are
     "not_finite"; -inf is allowed for `last_t_s` only (no sample yet).
     """
-    vx, vy, yaw, h, n, e, t = (
+    vx, vy, yaw, h, n, e, t, rate = (
         np.asarray(a, dtype=float)
-        for a in (vx_body_mps, vy_body_mps, yaw_rad, height_m, north_m, east_m, t_s)
-    )
+        for a in (vx_body_mps, vy_body_mps, yaw_rad, height_m, north_m, east_m, t_s,
+                  yaw_rate_radps)
+    )  # fmt: skip
     last = np.asarray(last_t_s, dtype=float)
-    shape = np.broadcast_shapes(*(a.shape for a in (vx, vy, yaw, h, n, e, t, last)))
+    shape = np.broadcast_shapes(*(a.shape for a in (vx, vy, yaw, h, n, e, t, rate, last)))
     finite = np.ones(shape, dtype=bool)
-    for a in (vx, vy, yaw, h, n, e, t):
+    for a in (vx, vy, yaw, h, n, e, t, rate):
         finite &= np.isfinite(a)
     with np.errstate(invalid="ignore", over="ignore"):
         checks = [
@@ -102,6 +108,7 @@ def own_state_codes(
             (_SPEED, np.hypot(vx, vy) > limits.max_speed_mps),
             (_HEIGHT, (h < limits.min_height_m) | (h > limits.max_height_m)),
             (_YAW, np.abs(yaw) > limits.max_abs_yaw_rad),
+            (_YAW_RATE, np.abs(rate) > limits.max_abs_yaw_rate_radps),
             (_POSITION, np.maximum(np.abs(n), np.abs(e)) > limits.max_abs_position_m),
             (_BACKWARDS, t < last),
         ]
@@ -170,14 +177,17 @@ def own_state_problem(
     vx, vy = _as_float(own.vx_body_mps), _as_float(own.vy_body_mps)
     yaw, h, t = _as_float(own.yaw_rad), _as_float(own.height_m), _as_float(own.t_s)
     n, e = _as_float(own.north_m), _as_float(own.east_m)
+    rate = _as_float(own.yaw_rate_radps)
     isfinite = math.isfinite
     if not (isfinite(vx) and isfinite(vy) and isfinite(yaw) and isfinite(h)):
         return "not_finite"
-    if not (isfinite(n) and isfinite(e) and isfinite(t)):
+    if not (isfinite(n) and isfinite(e) and isfinite(t) and isfinite(rate)):
         return "not_finite"
     problem = _motion_problem(vx, vy, yaw, h, limits)
     if problem is not None:
         return problem
+    if abs(rate) > limits.max_abs_yaw_rate_radps:
+        return "yaw_rate"
     if max(abs(n), abs(e)) > limits.max_abs_position_m:
         return "position"
     if last_t_s is not None and t < last_t_s:

@@ -30,6 +30,9 @@ class OwnState:
     height_m: float
     north_m: float = 0.0  #: local position, for the wall rule
     east_m: float = 0.0
+    #: the autopilot's yaw rate (rad/s, positive clockwise seen from above as yaw is); the
+    #: filter predicts with it under `BrainParams.yaw_rate_model` (0: a source without one)
+    yaw_rate_radps: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

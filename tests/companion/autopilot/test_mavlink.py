@@ -182,3 +182,44 @@ async def test_a_booting_autopilot_does_not_flap_the_link_and_its_position_wait_
             assert ap.links_lost == 1
     finally:
         boot.close()
+
+
+async def _turn(ap, yaw_rad: float, duration_s: float) -> list:
+    """Stream a hover setpoint holding `yaw_rad` (10 Hz) for `duration_s`; own states seen."""
+    seen, t_end, next_send = [], time.monotonic() + duration_s, 0.0
+    while time.monotonic() < t_end:
+        if time.monotonic() >= next_send:
+            await ap.send_velocity_ne(0.0, 0.0, yaw_rad)
+            next_send = time.monotonic() + 0.1
+        own = ap.latest.own
+        if not seen or own.t_s != seen[-1].t_s:
+            seen.append(own)
+        await asyncio.sleep(0.01)
+    return seen
+
+
+async def test_the_vehicles_yaw_rate_reaches_the_own_state() -> None:
+    from sitl_harness.vehicle_model import YAW_RATE_RADPS
+
+    port = free_port(socket.SOCK_DGRAM)
+    with running_vehicle("ardupilot", f"udpin:127.0.0.1:{port}", 3):
+        async with open_autopilot(f"udpout:127.0.0.1:{port}") as ap:
+            await ap.wait_ready(20.0)
+            await ap.set_guided()
+            await ap.arm()
+            await ap.takeoff(1.0)
+            held = await _turn(ap, 0.0, 1.0)
+            assert all(abs(s.yaw_rate_radps) < 1e-3 for s in held)  # heading held: no rate
+            # a new heading 2.5 rad away: the vehicle turns at its 90 deg/s limit, then settles
+            left = await _turn(ap, 2.5, 3.0)
+            right = await _turn(ap, 0.5, 3.0)
+    for turn, sign in ((left, 1.0), (right, -1.0)):
+        rates = [s.yaw_rate_radps for s in turn]
+        assert sign * max(rates, key=abs) == pytest.approx(YAW_RATE_RADPS, abs=0.02)
+        assert abs(rates[-1]) < 0.05  # arrived
+        # the reported rate is the yaw's rate of change (the telemetry's own timing)
+        fast = [s for s in turn if abs(s.yaw_rate_radps) > 0.9 * YAW_RATE_RADPS]
+        assert len(fast) >= 5, rates
+        a, b = fast[0], fast[-1]
+        slope = (b.yaw_rad - a.yaw_rad) / (b.t_s - a.t_s)
+        assert slope == pytest.approx(sign * YAW_RATE_RADPS, rel=0.25), (slope, len(fast))

@@ -88,12 +88,16 @@ async def test_mavsdk_backend_flies_stops_commanding_and_survives_a_vehicle_rest
             await ap.arm()
             await ap.takeoff(1.0)
             assert ap.latest.guided and ap.latest.mode == "OFFBOARD"
+            rates = []
             for _ in range(300):
                 await ap.send_velocity_ne(1.0, 0.0, math.radians(-45))
                 s = ap.latest
+                rates.append(s.own.yaw_rate_radps)
                 if s.vn_mps > 0.95 and abs(s.own.yaw_rad - math.radians(-45)) < 0.02:
                     break
                 await asyncio.sleep(0.05)
+            # the turn to -45 degrees shows in the attitude's angular velocity (body yaw rate)
+            assert all(math.isfinite(r) for r in rates) and min(rates) < -0.3, rates
             s = ap.latest
             assert s.vn_mps > 0.95 and s.own.yaw_rad == pytest.approx(math.radians(-45), abs=0.02)
             # body frame: flying north while facing north-west -> forward and right components

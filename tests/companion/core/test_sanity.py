@@ -29,7 +29,7 @@ from companion.core.types import NeighbourMessage, OwnState
 LIMITS = SanityLimits()
 TIGHT = SanityLimits(max_speed_mps=2.0, min_height_m=0.5, max_height_m=3.0, max_abs_yaw_rad=3.5,
                      max_abs_position_m=50.0, min_rssi_dbm=-90.0, max_rssi_dbm=-20.0,
-                     max_range_m=30.0)  # fmt: skip
+                     max_range_m=30.0, max_abs_yaw_rate_radps=3.0)  # fmt: skip
 SPECIAL = [math.nan, math.inf, -math.inf, 0.0, -0.0]
 
 
@@ -53,15 +53,18 @@ HEIGHT = _around(LIMITS.min_height_m, LIMITS.max_height_m, TIGHT.min_height_m, T
 YAW = _around(LIMITS.max_abs_yaw_rad, TIGHT.max_abs_yaw_rad)
 POSITION = _around(LIMITS.max_abs_position_m, TIGHT.max_abs_position_m)
 TIME = _around(4.0, 5.0)
+RATE = _around(LIMITS.max_abs_yaw_rate_radps, TIGHT.max_abs_yaw_rate_radps)
 
 
 @settings(max_examples=300, deadline=None)
 @given(vx=SPEED, vy=SPEED, yaw=YAW, h=HEIGHT, n=POSITION, e=POSITION, t=TIME,
-       last=st.one_of(st.none(), TIME), tight=st.booleans())  # fmt: skip
-def test_own_state_problem_equals_own_state_codes(vx, vy, yaw, h, n, e, t, last, tight) -> None:
+       last=st.one_of(st.none(), TIME), tight=st.booleans(), rate=RATE)  # fmt: skip
+def test_own_state_problem_equals_own_state_codes(vx, vy, yaw, h, n, e, t, last, tight, rate):
     limits = TIGHT if tight else LIMITS
-    want = own_state_codes(vx, vy, yaw, h, n, e, t, -math.inf if last is None else last, limits)
-    assert own_state_problem(OwnState(t, vx, vy, yaw, h, n, e), last, limits) == _name(want)
+    want = own_state_codes(vx, vy, yaw, h, n, e, t, -math.inf if last is None else last, limits,
+                           rate)  # fmt: skip
+    own = OwnState(t, vx, vy, yaw, h, n, e, yaw_rate_radps=rate)
+    assert own_state_problem(own, last, limits) == _name(want)
 
 
 @settings(max_examples=200, deadline=None)
@@ -84,11 +87,12 @@ def test_measurement_problem_equals_measurement_codes(rssi, rng, tight) -> None:
     assert measurement_problem(rssi, rng, limits) == _name(want)
 
 
-GOOD_OWN = {"vx": 0.5, "vy": -0.2, "yaw": 3.0, "h": 1.5, "n": 10.0, "e": -3.0, "t": 5.0}
+GOOD_OWN = {"vx": 0.5, "vy": -0.2, "yaw": 3.0, "h": 1.5, "n": 10.0, "e": -3.0, "t": 5.0,
+            "rate": 0.3}  # fmt: skip
 EDGES = {
     "vx": _edges(30.0, 2.0), "vy": _edges(30.0, 2.0), "yaw": _edges(2 * math.pi, 3.5),
     "h": _edges(-10.0, 500.0, 0.5, 3.0), "n": _edges(1e5, 50.0), "e": _edges(1e5, 50.0),
-    "t": _edges(4.0, 5.0),
+    "t": _edges(4.0, 5.0), "rate": _edges(20.0, 3.0),
 }  # fmt: skip
 
 
@@ -99,9 +103,11 @@ def test_every_limit_and_its_neighbouring_floats_agree_field_by_field() -> None:
             for v in values:
                 g = {**GOOD_OWN, field: v}
                 args = (g["vx"], g["vy"], g["yaw"], g["h"], g["n"], g["e"], g["t"])
-                own = OwnState(g["t"], g["vx"], g["vy"], g["yaw"], g["h"], g["n"], g["e"])
+                own = OwnState(g["t"], g["vx"], g["vy"], g["yaw"], g["h"], g["n"], g["e"],
+                               yaw_rate_radps=g["rate"])  # fmt: skip
                 for last in (None, 4.0, 5.0):
-                    want = own_state_codes(*args, -math.inf if last is None else last, limits)
+                    last_t = -math.inf if last is None else last
+                    want = own_state_codes(*args, last_t, limits, g["rate"])
                     assert own_state_problem(own, last, limits) == _name(want), (field, v, last)
                 if field in ("vx", "vy", "yaw", "h"):
                     msg = NeighbourMessage(2, 1, g["vx"], g["vy"], g["yaw"], g["h"])
@@ -119,3 +125,17 @@ def test_a_missing_field_is_not_finite_on_both_paths() -> None:
     own = OwnState(1.0, 0.1, 0.0, 0.0, 1.0, None, 0.0)  # type: ignore[arg-type]
     assert own_state_problem(own) == "not_finite" == REASONS[int(own_state_codes(
         0.1, 0.0, 0.0, 1.0, np.nan, 0.0, 1.0))]  # fmt: skip
+
+
+def test_the_own_yaw_rate_is_checked_finite_and_within_its_limit() -> None:
+    own = OwnState(1.0, 0.1, 0.0, 0.0, 1.0, 0.0, 0.0, yaw_rate_radps=0.5)
+    assert own_state_problem(own) is None and LIMITS.max_abs_yaw_rate_radps == 20.0
+    for rate, why in ((math.nan, "not_finite"), (-math.inf, "not_finite"), (25.0, "yaw_rate"),
+                      (-20.5, "yaw_rate"), (None, "not_finite")):  # fmt: skip
+        bad = OwnState(1.0, 0.1, 0.0, 0.0, 1.0, 0.0, 0.0, yaw_rate_radps=rate)  # type: ignore
+        assert own_state_problem(bad) == why, rate
+    assert own_state_problem(own, None, TIGHT) is None
+    fast = OwnState(1.0, 0.1, 0.0, 0.0, 1.0, 0.0, 0.0, yaw_rate_radps=-3.5)
+    assert own_state_problem(fast, None, TIGHT) == "yaw_rate"
+    codes = own_state_codes(0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, yaw_rate_radps=[0.0, 21.0, np.nan])
+    assert [REASONS[c] for c in codes] == ["ok", "yaw_rate", "not_finite"]

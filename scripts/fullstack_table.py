@@ -1,0 +1,149 @@
+"""Full-stack collision table: `swarmlink sim` runs one after another; prints JSON + markdown.
+
+For every radio x team size x seed, one real `swarmlink sim` run (built-in vehicles, daemons,
+zenoh air node, ground recorder: real processes, real time) into OUT/<radio>-n<N>-s<seed>, then
+from its metrics.json: whether it collided, the per-pair bearing RMSE (every receiver-sender
+pair's estimate against truth, `ground.metrics`), flight time; and from the daemons' flight
+logs whether the machine kept real time: setpoints per second in flight against the control
+rate and the Brain step time (the /command records' `step_s`). A run whose metrics.json exists
+is not flown again (re-run the command to resume). Larger teams get an arena that keeps the
+3-drone density (side 4 m * sqrt(N / 3), as configs/campaigns/teams.toml).
+
+Usage (the issue's target: 3 and 5 drones, 120 s, 10 seeds, the default method, RSSI):
+  .venv/bin/python scripts/fullstack_table.py --out out/fullstack
+  .venv/bin/python scripts/fullstack_table.py --out out/fullstack --radios rssi uwb
+  .venv/bin/python scripts/fullstack_table.py --out out/fullstack-paper --method paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.flightlog import FlightLogError, read_flightlog
+
+
+def arena_m(drones: int) -> float:
+    """The arena side that keeps the paper's config-11 density (3 drones in 4 m) for N drones."""
+    return round(4.0 * math.sqrt(drones / 3.0), 3)
+
+
+def fly(out: Path, radio: str, drones: int, seed: int, args: argparse.Namespace) -> float:
+    """One `swarmlink sim` run into `out` (skipped when it finished before); wall seconds."""
+    if (out / "metrics.json").is_file():
+        return 0.0
+    argv = [
+        sys.executable, "-m", "swarmlink", "sim", "--drones", str(drones),
+        "--arena", str(arena_m(drones)), "--duration", str(args.duration), "--radio", radio,
+        "--seed", str(seed), "--out", str(out), "--live", "off",
+    ]  # fmt: skip
+    if args.method:
+        argv += ["--set", f'method="{args.method}"']
+    t0 = time.monotonic()
+    with open(out.parent / f"{out.name}.log", "w", encoding="utf-8") as log:
+        subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, check=False)
+    return time.monotonic() - t0
+
+
+def realtime(out: Path, control_hz: float) -> dict[str, Any]:
+    """How well the daemons kept time: setpoints/s in flight over control_hz, step_s p50/p99."""
+    rates, steps = [], []
+    for path in sorted(out.glob("drone*.mcap")):
+        try:
+            cmds = [r for r in read_flightlog(path, {"/command"})]
+        except FlightLogError:
+            continue
+        if len(cmds) < 2:
+            continue
+        span_s = (cmds[-1].log_time_ns - cmds[0].log_time_ns) / 1e9
+        rates.append((len(cmds) - 1) / span_s / control_hz if span_s > 0 else math.nan)
+        steps += [r.data["step_s"] for r in cmds if "step_s" in r.data]
+    return {
+        "setpoint_rate_ratio_min": float(min(rates)) if rates else math.nan,
+        "step_s_p50": float(np.percentile(steps, 50)) if steps else math.nan,
+        "step_s_p99": float(np.percentile(steps, 99)) if steps else math.nan,
+    }
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """One table row from the runs of one radio and team size."""
+    pair_bearing = [b for r in rows for b in r["pair_bearing_rmse_rad"] if math.isfinite(b)]
+    return {
+        "runs": len(rows),
+        "collided": sum(r["collided"] for r in rows),
+        "failed": sum(r["error"] is not None for r in rows),
+        "pair_bearing_rmse_rad_mean": float(np.mean(pair_bearing)) if pair_bearing else math.nan,
+        "pair_bearing_rmse_rad_median": float(np.median(pair_bearing))
+        if pair_bearing
+        else math.nan,
+        "pair_bearing_rmse_rad_max": float(np.max(pair_bearing)) if pair_bearing else math.nan,
+        "flight_time_s_mean": float(np.mean([r["flight_time_s"] for r in rows])),
+        "setpoint_rate_ratio_min": float(np.nanmin([r["setpoint_rate_ratio_min"] for r in rows])),
+        "step_s_p99_max": float(np.nanmax([r["step_s_p99"] for r in rows])),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="one directory per run inside")
+    parser.add_argument("--drones", type=int, nargs="+", default=[3, 5])
+    parser.add_argument("--radios", nargs="+", default=["rssi"], choices=["rssi", "uwb"])
+    parser.add_argument("--seeds", type=int, default=10, help="seeds 1..N per team size")
+    parser.add_argument("--duration", type=float, default=120.0, help="flight time, s")
+    parser.add_argument("--method", help="every daemon's task.method (default: the default)")
+    parser.add_argument("--control-hz", type=float, default=10.0, help="the scenario's rate")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs, table = [], {}
+    for radio in args.radios:
+        for n in args.drones:
+            rows = []
+            for seed in range(1, args.seeds + 1):
+                out = args.out / f"{radio}-n{n}-s{seed}"
+                wall_s = fly(out, radio, n, seed, args)
+                try:
+                    m = json.loads((out / "metrics.json").read_text())
+                except (OSError, ValueError) as exc:
+                    m = {"collided": False, "flight_time_s": math.nan, "pairs": [],
+                         "error": f"no metrics.json: {exc}"}  # fmt: skip
+                row = {
+                    "radio": radio, "drones": n, "seed": seed, "wall_s": wall_s,
+                    "collided": bool(m["collided"]), "flight_time_s": m["flight_time_s"],
+                    "error": m.get("error"), "ended_by": m.get("ended_by"),
+                    "pair_bearing_rmse_rad": [
+                        p.get("bearing_rmse_rad", math.nan) for p in m.get("pairs", [])
+                    ],
+                    "bearing_rmse_rad": m.get("bearing_rmse_rad", math.nan),
+                    **realtime(out, args.control_hz),
+                }  # fmt: skip
+                print(json.dumps(row), file=sys.stderr, flush=True)
+                rows.append(row)
+            runs += rows
+            table[f"{radio} n={n}"] = summarise(rows)
+    print(json.dumps({"method": args.method or "default", "table": table, "runs": runs}))
+    print()
+    print(
+        "| radio, drones | runs | collided | pair bearing RMSE mean / median / max (rad) "
+        "| mean flight time (s) | min setpoint rate / control rate | max step p99 (ms) |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, t in table.items():
+        print(
+            f"| {name} | {t['runs']} | {t['collided']} | {t['pair_bearing_rmse_rad_mean']:.2f} / "
+            f"{t['pair_bearing_rmse_rad_median']:.2f} / {t['pair_bearing_rmse_rad_max']:.2f} | "
+            f"{t['flight_time_s_mean']:.1f} | {t['setpoint_rate_ratio_min']:.2f} | "
+            f"{1e3 * t['step_s_p99_max']:.1f} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
