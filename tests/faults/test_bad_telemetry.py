@@ -229,7 +229,8 @@ def _corrupt_infinite_variance(x, P):
     [_corrupt_nan_state, _corrupt_asymmetric, _corrupt_not_positive, _corrupt_infinite_variance],
 )
 def test_a_filter_gone_bad_is_reset_by_the_health_check(corrupt) -> None:
-    brain = Brain(drone_config(1).brain_params(), 1)
+    # the paper's one filter per neighbour (the corruptions index its state)
+    brain = Brain(drone_config(1, task={"method": "paper"}).brain_params(), 1)
 
     def own(t: float) -> OwnState:
         return OwnState(t, 0.5, 0.0, 0.0, 1.0, 2.0, 2.0)
