@@ -54,8 +54,11 @@ def fly(out: Path, radio: str, drones: int, seed: int, args: argparse.Namespace)
 
 
 def realtime(out: Path, control_hz: float) -> dict[str, Any]:
-    """How well the daemons kept time: setpoints/s in flight over control_hz, step_s p50/p99."""
-    rates, steps = [], []
+    """How well the daemons kept time, from their /command records: setpoints per second over
+    control_hz (above 1: the event-driven steps on receptions add setpoints), the share of
+    setpoints that came late (more than 2 control periods after the previous one), the longest
+    gap, and the step time (state sample to setpoint sent, `step_s`) p50/p99."""
+    rates, steps, gaps = [], [], []
     for path in sorted(out.glob("drone*.mcap")):
         try:
             cmds = [r for r in read_flightlog(path, {"/command"})]
@@ -63,11 +66,16 @@ def realtime(out: Path, control_hz: float) -> dict[str, Any]:
             continue
         if len(cmds) < 2:
             continue
-        span_s = (cmds[-1].log_time_ns - cmds[0].log_time_ns) / 1e9
+        t_s = np.array([r.log_time_ns for r in cmds]) / 1e9
+        span_s = t_s[-1] - t_s[0]
         rates.append((len(cmds) - 1) / span_s / control_hz if span_s > 0 else math.nan)
+        gaps.append(np.diff(t_s))
         steps += [r.data["step_s"] for r in cmds if "step_s" in r.data]
+    gap = np.concatenate(gaps) if gaps else np.empty(0)
     return {
         "setpoint_rate_ratio_min": float(min(rates)) if rates else math.nan,
+        "late_setpoint_share": float(np.mean(gap > 2.0 / control_hz)) if gap.size else math.nan,
+        "max_setpoint_gap_s": float(gap.max()) if gap.size else math.nan,
         "step_s_p50": float(np.percentile(steps, 50)) if steps else math.nan,
         "step_s_p99": float(np.percentile(steps, 99)) if steps else math.nan,
     }
@@ -87,6 +95,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "pair_bearing_rmse_rad_max": float(np.max(pair_bearing)) if pair_bearing else math.nan,
         "flight_time_s_mean": float(np.mean([r["flight_time_s"] for r in rows])),
         "setpoint_rate_ratio_min": float(np.nanmin([r["setpoint_rate_ratio_min"] for r in rows])),
+        "late_setpoint_share_max": float(np.nanmax([r["late_setpoint_share"] for r in rows])),
+        "max_setpoint_gap_s": float(np.nanmax([r["max_setpoint_gap_s"] for r in rows])),
         "step_s_p99_max": float(np.nanmax([r["step_s_p99"] for r in rows])),
     }
 
@@ -132,15 +142,16 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         "| radio, drones | runs | collided | pair bearing RMSE mean / median / max (rad) "
-        "| mean flight time (s) | min setpoint rate / control rate | max step p99 (ms) |"
+        "| mean flight time (s) | late setpoints (max share) | longest gap (s) "
+        "| step p99, worst run (ms) |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, t in table.items():
         print(
             f"| {name} | {t['runs']} | {t['collided']} | {t['pair_bearing_rmse_rad_mean']:.2f} / "
             f"{t['pair_bearing_rmse_rad_median']:.2f} / {t['pair_bearing_rmse_rad_max']:.2f} | "
-            f"{t['flight_time_s_mean']:.1f} | {t['setpoint_rate_ratio_min']:.2f} | "
-            f"{1e3 * t['step_s_p99_max']:.1f} |"
+            f"{t['flight_time_s_mean']:.1f} | {100 * t['late_setpoint_share_max']:.2f} % | "
+            f"{t['max_setpoint_gap_s']:.2f} | {1e3 * t['step_s_p99_max']:.1f} |"
         )
     return 0
 
