@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
 from companion.core.cones import ConeParams
-from companion.core.methods import DEFAULT_METHOD, with_method
+from companion.core.methods import DEFAULT_METHOD, method_overrides, with_method
 from companion.core.task import Arena, TaskParams
 from ground.metrics import SquareArena, run_metrics, segment_min_distance_m
 from sitl_harness import dynamics, layouts
@@ -155,7 +155,11 @@ class Cell:
 
 
 def resolved(cell: Cell) -> dict[str, Any]:
-    """The cell's parameters as plain JSON-able data (stored next to every result)."""
+    """The cell's parameters as plain JSON-able data (stored next to every result), with the
+    method its brain table flies and what that method meant (`method`, `method_overrides`): a
+    run of the default method stays tied to the default it flew, and a campaign resumed after
+    the default changed is refused (`ResultStore.check_params`)."""
+    method = cell.brain.get("method", DEFAULT_METHOD)
     return {
         "arena_side_m": cell.arena_side_m,
         "diameter_m": cell.diameter_m,
@@ -164,6 +168,8 @@ def resolved(cell: Cell) -> dict[str, Any]:
         "sim": dataclasses.asdict(cell.sim),
         "channel": dataclasses.asdict(cell.channel),
         "brain": dict(cell.brain),
+        "method": method,
+        "method_overrides": dict(method_overrides(method)),
         # only when not the default, so the stored parameters of earlier campaigns stay the same
         **({"decider": cell.decider} if cell.decider != "brain" else {}),
     }
