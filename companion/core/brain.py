@@ -526,9 +526,10 @@ def decide_step(
 ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
     """Cones from the (extrapolated) estimates, the room task, the speed clamp.
 
-    The paper policy runs on the compiled kernels when they are in use (the same numbers).
+    The paper and combined policies run on the compiled kernels when they are in use (the
+    same numbers).
     """
-    if compiled.enabled() and params.task.policy == "paper":
+    if compiled.enabled() and params.task.policy in ("paper", "combined"):
         from companion.core.compiled import brain_glue
 
         return brain_glue.decide_step(params, state, t_s, own)
@@ -649,6 +650,7 @@ class Brain:
         self.own_id = int(own_id)
         self.state = initial_state((), params.n_slots, params.hypotheses)
         self._slot_of: dict[int, int] = {}
+        self._single = None  #: the compiled step's arrays (`brain_glue.SingleStep`), made once
 
     @property
     def neighbour_ids(self) -> tuple[int, ...]:
@@ -663,7 +665,6 @@ class Brain:
         A non-finite own state raises ValueError (nothing is stepped); a reception with a
         non-finite field is ignored and counted in `n_ignored`.
         """
-        p = self.params
         bad = [f for f in _OWN_FIELDS if not math.isfinite(getattr(own, f))]
         if bad or not math.isfinite(t_s):
             raise ValueError(
@@ -673,6 +674,16 @@ class Brain:
         own_a = OwnArrays(
             own.vx_body_mps, own.vy_body_mps, own.yaw_rad, own.height_m, own.north_m, own.east_m
         )
+        return self._step(t_s, own_a, receptions)
+
+    def _step(
+        self, t_s: float, own_a: OwnArrays, receptions: Sequence[Reception]
+    ) -> tuple[VelocityCommand, BrainDiagnostics]:
+        """`step` from the own state as the kernels take it (checked finite by the caller)."""
+        p = self.params
+        fused = _fused_glue(p)
+        if fused is not None:
+            return self._step_fused(fused, t_s, own_a, receptions)
         state, freed_mask = expire(p, self.state, t_s)
         by_slot = {s: i for i, s in self._slot_of.items()}
         freed_ids = tuple(by_slot[s] for s in np.flatnonzero(freed_mask))
@@ -755,8 +766,110 @@ class Brain:
         )
         return VelocityCommand(float(cmd[0]), float(cmd[1]), rule_e), diag
 
+    def _step_fused(
+        self, glue, t_s: float, own_a: OwnArrays, receptions: Sequence[Reception]
+    ) -> tuple[VelocityCommand, BrainDiagnostics]:
+        """`_step` in one kernel call (`brain_glue.SingleStep`): the same bookkeeping of sender
+        ids and slots as the numpy path, the receptions in time order (the rounds' order for
+        each slot), the state updated in place, the diagnostics from one list per output."""
+        p = self.params
+        n_slots = p.n_slots
+        single = self._single
+        if single is None or single.n_slots != n_slots:
+            single = self._single = glue.SingleStep(n_slots)
+        state = self.state = glue.owned_state(self.state, n_slots, p.hypotheses)
+        slot_of = self._slot_of
+        # expire as the kernel will (the same comparison), to free the ids before assigning
+        timeout = p.silence_timeout_s
+        freed_ids: tuple[int, ...] = ()
+        if slot_of:
+            last = state.last_rx_s.tolist()
+            active = state.active.tolist()
+            freed_slots = [s for s in range(n_slots) if active[s] and t_s - last[s] > timeout]
+            if freed_slots:
+                by_slot = {s: i for i, s in slot_of.items()}
+                freed_ids = tuple(by_slot[s] for s in freed_slots if s in by_slot)
+                for sid in freed_ids:
+                    del slot_of[sid]
+        rec_i: list[tuple[int, int]] = []
+        rec_f: list[tuple[float, ...]] = []
+        n_ignored = n_no_slot = 0
+        nan = math.nan
+        for r in sorted(receptions, key=_rx_time) if len(receptions) > 1 else receptions:
+            m = r.message
+            sid = m.sender_id
+            if sid == self.own_id or not _finite_reception(r):
+                n_ignored += 1
+                continue
+            slot = slot_of.get(sid)
+            if slot is None:
+                used = set(slot_of.values())
+                slot = next((s for s in range(n_slots) if s not in used), None)
+                if slot is None:
+                    n_no_slot += 1
+                    continue
+                slot_of[sid] = slot
+            rec_i.append((slot, m.seq))
+            rssi, rng = r.rssi_dbm, r.range_m
+            rec_f.append((
+                m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s,
+                nan if rssi is None else rssi, nan if rng is None else rng,
+            ))  # fmt: skip
+        if rec_i:
+            ri, rf = np.array(rec_i, dtype=np.int64), np.array(rec_f, dtype=float)
+        else:
+            ri, rf = _NO_REC_I, _NO_REC_F
+        slots, out_f, out_i, created_mask, _ = single.run(p, state, t_s, own_a, ri, rf)
+        by_slot = {s: i for i, s in slot_of.items()}
+        created = tuple(by_slot[s] for s in range(n_slots) if created_mask[s])
+        active = state.active.tolist()
+        for sid in [i for i, s in slot_of.items() if not active[s]]:
+            del slot_of[sid]  # a sender whose first message was dropped holds no slot
+        x_all, P_all = state.x.copy(), state.P.copy()  # the diagnostics' own copy
+        neighbours = tuple([
+            NeighbourDiagnostics(
+                sid, s, x_all[s], P_all[s], (row[0], row[1]), (row[5], row[6]), row[2], row[3],
+                row[4], row[7],
+            )
+            for sid, s in sorted(slot_of.items(), key=_by_slot)
+            for row in (slots[s],)
+        ])  # fmt: skip
+        rule_e = Rule(out_i[0])
+        diag = BrainDiagnostics(
+            t_s=float(t_s),
+            rule=rule_e,
+            n_rejected=out_i[1],
+            wall_distance_m=out_f[2],
+            velocity_in_cones=bool(out_i[2]),
+            neighbours=neighbours,
+            created=created,
+            freed=freed_ids,
+            n_accepted=out_i[3],
+            n_ignored=n_ignored + out_i[4],
+            n_no_slot=n_no_slot,
+            n_gated=out_i[5],
+            n_reset=out_i[6],
+        )
+        return VelocityCommand(out_f[0], out_f[1], rule_e), diag
+
 
 _by_slot = operator.itemgetter(1)  #: sort (sender id, slot) pairs by slot
+_NO_REC_I = np.empty((0, 2), dtype=np.int64)
+_NO_REC_F = np.empty((0, 7))
+
+
+def _rx_time(r: Reception) -> float:
+    return r.rx_time_s
+
+
+def _fused_glue(params: BrainParams):
+    """The compiled glue module when its fused single-Brain step serves these params, else
+    None (numpy, or a model or policy the kernels do not implement)."""
+    if not compiled.enabled():
+        return None
+    from companion.core.compiled import brain_glue
+
+    return brain_glue if brain_glue.fused_supported(params) else None
 
 
 def _compiled_glue(params: BrainParams):

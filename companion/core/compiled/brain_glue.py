@@ -1,5 +1,7 @@
-"""The Brain's compiled path: `brain.ingest` and `brain.decide_step` (paper policy) on the kernels
-of `brain_kernels`, with the same inputs and outputs as the numpy reference in `brain`."""
+"""The Brain's compiled path: `brain.ingest` and `brain.decide_step` ("paper" and "combined"
+policies) on the kernels of `brain_kernels`, with the same inputs and outputs as the numpy
+reference in `brain`; and `SingleStep`, a single `Brain`'s whole step in one kernel call into
+arrays allocated once (the daemon's form: no per-step reshapes or conversions of the state)."""
 
 from __future__ import annotations
 
@@ -10,6 +12,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.compiled import brain_kernels as bk
+
+#: the task policies the decision kernel implements (ORCA stays on numpy)
+POLICIES = ("paper", "combined")
 
 
 class _Consts(NamedTuple):
@@ -33,7 +38,8 @@ _SUPPORTED: dict[int, tuple[object, bool]] = {}
 
 
 def supported(params) -> bool:
-    """Do the kernels implement these models? (Exact types: a subclass may change the maths.)
+    """Do the kernels implement these models (the filters: ingest)? Exact types: a subclass
+    may change the maths. The decision kernels serve `POLICIES` only (`fused_supported`).
 
     Asked at every step: the answer is kept per (frozen) BrainParams object."""
     hit = _SUPPORTED.get(id(params))
@@ -47,12 +53,16 @@ def supported(params) -> bool:
         and type(m.rssi) is RssiModel
         and type(m.uwb) is UwbRangeModel
         and type(m.process) is ProcessModel
-        and not params.yaw_rate_model  # the turning prediction runs on numpy only
     )
     if len(_SUPPORTED) > 64:
         _SUPPORTED.clear()
     _SUPPORTED[id(params)] = (params, answer)
     return answer
+
+
+def fused_supported(params) -> bool:
+    """Can `SingleStep` run a whole Brain step with these params (models and policy)?"""
+    return params.task.policy in POLICIES and supported(params)
 
 
 def _consts(params) -> _Consts:
@@ -122,12 +132,25 @@ def _flat(a, shape: tuple[int, ...], dtype=np.float64) -> NDArray:
 
 def _own(own, batch: tuple[int, ...]) -> list[NDArray]:
     """The six own-state fields the kernels use as flat float arrays (one conversion for a single
-    drone's floats); the yaw rate serves only the numpy turning model."""
+    drone's floats)."""
     own = tuple(own)[:6]
     if not batch and all(isinstance(v, float) for v in own):
         flat = np.array(own, dtype=float)
         return [flat[i : i + 1] for i in range(len(own))]
     return [_flat(a, batch) for a in own]
+
+
+def _turning(params, own) -> bool:
+    """Do the filters predict with the own yaw rate (`yaw_rate_model` and a rate given)?"""
+    return bool(params.yaw_rate_model) and own.yaw_rate_radps is not None
+
+
+def _rate(params, own, batch: tuple[int, ...]) -> NDArray:
+    """The own yaw rate per drone for the turning prediction (empty when not used)."""
+    return _flat(own.yaw_rate_radps, batch) if _turning(params, own) else _NO_RATE
+
+
+_NO_RATE = np.empty(0)
 
 
 _NO_H = np.empty((0, 1, 10))
@@ -178,8 +201,8 @@ def ingest(params, state, own, rx, inplace: bool = False):
     n_gated = np.empty(n, dtype=np.int64)
     bk.ingest(
         c.ingest_pars, c.own_var, c.q, c.centre, K, params.init_guess == "one_metre", c.turns,
-        x, P, active, last_rx, last_seq, direction, hx, hP, hll,
-        *_own(own, batch),
+        _turning(params, own), x, P, active, last_rx, last_seq, direction, hx, hP, hll,
+        *_own(own, batch), _rate(params, own, batch),
         _flat(rx.received, shape, bool), _flat(rx.seq, shape, np.int64),
         *(_flat(a, shape) for a in rx[2:]),
         accepted, ignored, created, n_gated, reset,
@@ -209,8 +232,11 @@ def ingest(params, state, own, rx, inplace: bool = False):
     return new, info
 
 
-def decide_step(params, state, t_s, own):
-    """`brain.decide_step` for the paper policy on the kernels (see there)."""
+def decide_step(params, state, t_s, own, cone_margin_m=None):
+    """`brain.decide_step` for the "paper" and "combined" policies on the kernels (see there).
+
+    `cone_margin_m` `(..., S)` (None: zeros, the paper's cones) is added to the combined radius
+    2r of each neighbour's cone in eq. 12, widening it (e.g. by the estimate's uncertainty)."""
     c = _consts(params)
     shape = state.active.shape
     batch = shape[:-1]
@@ -229,12 +255,14 @@ def decide_step(params, state, t_s, own):
     direction = np.asarray(state.direction_ne, dtype=float)
     if direction.shape != (*batch, 2):
         direction = np.broadcast_to(direction, (*batch, 2))
+    margin = _zeros(n) if cone_margin_m is None else _flat(cone_margin_m, shape)
     o = _own(own, batch)
-    bk.decide_paper(
+    bk.decide(
         c.decide_pars, c.verts, c.inward, c.centre, c.sched, c.turn_c, c.turn_s, float(t_s),
+        params.task.policy == "combined",
         np.ascontiguousarray(state.x).reshape(n, 10), state.active.reshape(n),
         np.ascontiguousarray(state.last_rx_s).reshape(n),
-        np.ascontiguousarray(direction).reshape(d, 2),
+        np.ascontiguousarray(direction).reshape(d, 2), margin,
         *(o[i] for i in (0, 1, 2, 4, 5)),
         cmd, rule, new_dir, n_rej, wall_d, in_cones, rel_pos, rng, axis, alpha,
     )  # fmt: skip
@@ -251,3 +279,93 @@ def decide_step(params, state, t_s, own):
     }
     new = state._replace(direction_ne=new_dir.reshape(*batch, 2))
     return new, cmd.reshape(*batch, 2), rule.reshape(batch), info
+
+
+_ZEROS: dict[int, NDArray] = {}
+
+
+def _zeros(n: int) -> NDArray:
+    """A read-only array of n zeros (shared: the kernels only read it)."""
+    z = _ZEROS.get(n)
+    if z is None:
+        if len(_ZEROS) > 64:
+            _ZEROS.clear()
+        z = _ZEROS[n] = np.zeros(n)
+        z.flags.writeable = False
+    return z
+
+
+class SingleStep:
+    """A single Brain's whole step (expire, ingest, decide) in one kernel call.
+
+    Holds the step's input and output arrays (allocated once, reused every step) and takes
+    the Brain's own state arrays, which the kernel updates in place (`owned_state` makes sure
+    they are the Brain's own contiguous arrays). `run` returns the outputs as plain Python
+    lists, one conversion each, for the diagnostics.
+    """
+
+    __slots__ = ("n_slots", "own", "out_slot", "out_f", "out_i", "out_b", "opts", "margin")
+
+    def __init__(self, n_slots: int) -> None:
+        self.n_slots = n_slots
+        self.own = np.zeros(7)
+        self.out_slot = np.empty((n_slots, 8))
+        self.out_f = np.empty(3)
+        self.out_i = np.empty(7, dtype=np.int64)
+        self.out_b = np.empty((2, n_slots), dtype=bool)
+        self.opts = np.empty(4, dtype=np.int64)
+        self.margin = np.zeros(n_slots)
+
+    def run(self, params, state, t_s: float, own, rec_i: NDArray, rec_f: NDArray):
+        """Step `state` (updated in place) by the receptions `rec_i`, `rec_f` (see
+        `brain_kernels.step_one`); returns (per-slot rows, [cmd x, y, wall distance],
+        [rule, rejected, in cones, accepted, ignored, gated, reset], created, freed)."""
+        c = _consts(params)
+        K = params.hypotheses
+        o = self.own
+        o[0], o[1], o[2], o[3], o[4], o[5] = own[:6]
+        turning = _turning(params, own)
+        o[6] = own.yaw_rate_radps if turning else 0.0
+        opts = self.opts
+        opts[0], opts[1] = K, params.init_guess == "one_metre"
+        opts[2], opts[3] = turning, params.task.policy == "combined"
+        if K > 1:
+            hx, hP, hll = state.hx, state.hP, state.hll
+        else:
+            hx, hP, hll = _NO_H, _NO_HP, _NO_HLL
+        bk.step_one(
+            c.ingest_pars, c.own_var, c.q, c.centre, c.turns, c.decide_pars, c.verts, c.inward,
+            c.sched, c.turn_c, c.turn_s, opts, state.x, state.P, state.active, state.last_rx_s,
+            state.last_seq, state.direction_ne.reshape(1, 2), hx, hP, hll,
+            o, float(t_s), rec_i, rec_f, self.margin,
+            self.out_slot, self.out_f, self.out_i, self.out_b,
+        )  # fmt: skip
+        return (
+            self.out_slot.tolist(),
+            self.out_f.tolist(),
+            self.out_i.tolist(),
+            self.out_b[0].tolist(),
+            self.out_b[1].tolist(),
+        )
+
+
+_STATE_DTYPES = (np.float64, np.float64, np.bool_, np.float64, np.int64, np.float64)
+
+
+def owned_state(state, n_slots: int, K: int):
+    """`state` itself when its arrays can be updated in place by `SingleStep` (C-contiguous,
+    writeable, the kernel's dtypes and shapes), else a state of such copies."""
+    ok = state.x.shape == (n_slots, 10) and state.direction_ne.shape == (2,)
+    arrays = list(state[:6]) + ([state.hx, state.hP, state.hll] if K > 1 else [])
+    dtypes = _STATE_DTYPES + ((np.float64,) * 3 if K > 1 else ())
+    for a, dt in zip(arrays, dtypes, strict=True):
+        if not (
+            type(a) is np.ndarray and a.dtype == dt and a.flags.c_contiguous and a.flags.writeable
+        ):
+            ok = False
+    if ok and K > 1:
+        ok = state.hx.shape == (n_slots, K, 10)
+    if ok:
+        return state
+    fix = [np.array(a, dtype=dt) for a, dt in zip(arrays, dtypes, strict=True)]
+    return type(state)(*fix) if K > 1 else type(state)(*fix, None, None, None)

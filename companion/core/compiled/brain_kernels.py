@@ -19,6 +19,7 @@ from companion.core.compiled.ekf_kernels import (
     healthy_one,
     own_rows,
     predict_one,
+    predict_turning_one,
     range_loglik_one,
     range_row,
 )
@@ -78,16 +79,17 @@ def _start(x0, P0, z, turn, dist, dn, de, yaw, one_metre, pos_var, var_own):
 
 
 @njit(**_JIT)
-def ingest(
-    pars, own_var, q, centre, K, one_metre, turns,
+def _ingest_row(
+    pars, own_var, q, centre, K, one_metre, turns, turning,
     x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
-    o_vx, o_vy, o_yaw, o_h, o_n, o_e,
-    received, seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
-    accepted, ignored, created, n_gated, reset,
+    drone, row, o_vx, o_vy, o_yaw, o_h, o_n, o_e, o_rate,
+    seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
+    z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
 ):  # fmt: skip
-    """`brain.ingest` for every drone and slot (see there); `pars` holds the scalars:
-    [timeout, init distance (NaN: measured), position var, diagonal, gate (inf: none),
-    hypothesis memory, RSSI Pn, gamma, var, UWB var]."""
+    """One reception of one slot (`brain.ingest`'s work for one row), state updated in place.
+
+    Returns (status, rows gated, reset): status 0 = ignored (duplicate / older), 1 = accepted,
+    2 = accepted by a free slot (a new neighbour). `pars`: see `ingest`; the rest is scratch."""
     timeout, init_d, pos_var, diag, gate, memory = (
         pars[0],
         pars[1],
@@ -97,126 +99,164 @@ def ingest(
         pars[5],
     )
     pn, gamma, rssi_var, uwb_var = pars[6], pars[7], pars[8], pars[9]
+    d = (seq - last_seq[row]) % SEQ_MODULUS
+    if d < 0:
+        d += SEQ_MODULUS
+    fresh = d > 0 and d < _HALF_SEQ and r_t >= last_rx[row]
+    was_active = active[row]
+    if was_active and not fresh:
+        return 0, 0, False
+    z[0], z[1], z[2], z[3] = o_vx, o_vy, r_vx, r_vy
+    z[4], z[5], z[6], z[7] = r_yaw, o_yaw, r_h, o_h
+    dt = r_t - last_rx[row] if was_active else 0.0
+    dt = min(max(dt, 0.0), timeout)
+    has_rssi, has_rng = math.isfinite(r_rssi), math.isfinite(r_rng)
+    # where a new filter starts (the own flight direction, the measured range)
+    dn, de = direction_ne[drone, 0], direction_ne[drone, 1]
+    if not one_metre and (math.isnan(dn) or math.isnan(de)):
+        dn, de = _towards_centre(centre, o_n, o_e)
+    if math.isnan(init_d):
+        if has_rng:
+            dist = r_rng
+        elif has_rssi:
+            dist = 10.0 ** ((pn - r_rssi) / (10.0 * gamma))
+        else:
+            dist = 1.0
+        if math.isnan(dist):
+            dist = 1.0
+        dist = min(max(dist, 0.1), max(diag, 0.1))
+    else:
+        dist = init_d
+    for k in range(K):
+        if K == 1:
+            xs, Ps = x[row], P[row]
+        else:
+            xs, Ps = hx[row, k], hP[row, k]
+        for a in range(10):
+            xp[a] = xs[a]
+            for b in range(10):
+                Pc[a, b] = Ps[a, b]
+        if not was_active:
+            _start(xp, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
+        elif turning:
+            predict_turning_one(xp, Pc, dt, o_rate, q, F, A)
+        else:
+            predict_one(xp, Pc, dt, q)
+        ll = 0.0
+        if K > 1:
+            if has_rssi:
+                ll += range_loglik_one(xp, Pc, KIND_RSSI, pn, gamma, rssi_var, r_rssi)
+            if has_rng:
+                ll += range_loglik_one(xp, Pc, KIND_UWB, 0.0, 0.0, uwb_var, r_rng)
+        for a in range(10):
+            xc[a] = xp[a]
+        g = own_rows(xc, xp, Pc, u, z, own_var, math.inf)
+        if has_rssi:
+            g += range_row(xc, xp, Pc, u, KIND_RSSI, pn, gamma, rssi_var, r_rssi, gate)
+        if has_rng:
+            g += range_row(xc, xp, Pc, u, KIND_UWB, 0.0, 0.0, uwb_var, r_rng, gate)
+        bad = not healthy_one(xc, Pc, 1e4, 1e-6)
+        if bad:
+            _start(xc, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
+        for a in range(10):
+            xs[a] = xc[a]
+            for b in range(10):
+                Ps[a, b] = Pc[a, b]
+        gated_k[k] = g
+        was_reset[k] = bad
+        if K > 1:
+            if was_active:
+                score[k] = hll[row, k] * math.exp(-dt / memory) + ll
+            else:
+                score[k] = 0.0 + ll
+    if K == 1:
+        n_gated = gated_k[0]
+        any_reset = was_reset[0]
+    else:
+        any_reset = False
+        for k in range(K):
+            any_reset |= was_reset[k]
+        if any_reset:
+            low = score[0]
+            for k in range(1, K):  # numpy's min: NaN wins
+                if math.isnan(low):
+                    break
+                if math.isnan(score[k]) or score[k] < low:
+                    low = score[k]
+            for k in range(K):
+                if was_reset[k]:
+                    score[k] = low
+        best = 0
+        for k in range(1, K):  # numpy's argmax: the first maximum, NaN wins
+            if math.isnan(score[best]):
+                break
+            if score[k] > score[best] or math.isnan(score[k]):
+                best = k
+        for k in range(K):
+            hll[row, k] = score[k]
+        x[row] = hx[row, best]
+        P[row] = hP[row, best]
+        n_gated = gated_k[best]
+    active[row] = True
+    last_rx[row] = r_t
+    s_ = seq % SEQ_MODULUS
+    last_seq[row] = s_ + SEQ_MODULUS if s_ < 0 else s_
+    return 1 if was_active else 2, n_gated, any_reset
+
+
+@njit(**_JIT)
+def _scratch(K):
+    """The work arrays of `_ingest_row` (one set per kernel call)."""
+    return (
+        np.empty(8),
+        np.empty(10),
+        np.empty(10),
+        np.empty(10),
+        np.empty((10, 10)),
+        np.empty((10, 10)),
+        np.empty((10, 10)),
+        np.empty(K),
+        np.empty(K, dtype=np.bool_),
+        np.empty(K, dtype=np.int64),
+    )
+
+
+@njit(**_JIT)
+def ingest(
+    pars, own_var, q, centre, K, one_metre, turns, turning,
+    x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
+    o_vx, o_vy, o_yaw, o_h, o_n, o_e, o_rate,
+    received, seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
+    accepted, ignored, created, n_gated, reset,
+):  # fmt: skip
+    """`brain.ingest` for every drone and slot (see there); `pars` holds the scalars:
+    [timeout, init distance (NaN: measured), position var, diagonal, gate (inf: none),
+    hypothesis memory, RSSI Pn, gamma, var, UWB var]. With `turning` the filters predict with
+    the own yaw rate `o_rate` (`models.TurningProcessModel`); else `o_rate` is not read."""
     n_slots = active.shape[0] // o_vx.shape[0]
-    z = np.empty(8)
-    xp = np.empty(10)
-    xc = np.empty(10)
-    u = np.empty(10)
-    Pc = np.empty((10, 10))
-    score = np.empty(K)
-    was_reset = np.empty(K, dtype=np.bool_)
-    gated_k = np.empty(K, dtype=np.int64)
+    z, xp, xc, u, Pc, F, A, score, was_reset, gated_k = _scratch(K)
     for row in range(active.shape[0]):
         accepted[row] = created[row] = ignored[row] = reset[row] = False
         n_gated[row] = 0
         if not received[row]:
             continue
-        d = (seq[row] - last_seq[row]) % SEQ_MODULUS
-        if d < 0:
-            d += SEQ_MODULUS
-        fresh = d > 0 and d < _HALF_SEQ and r_t[row] >= last_rx[row]
-        was_active = active[row]
-        if was_active and not fresh:
+        drone = row // n_slots
+        rate = o_rate[drone] if turning else 0.0
+        status, g, bad = _ingest_row(
+            pars, own_var, q, centre, K, one_metre, turns, turning,
+            x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
+            drone, row, o_vx[drone], o_vy[drone], o_yaw[drone], o_h[drone], o_n[drone],
+            o_e[drone], rate,
+            seq[row], r_vx[row], r_vy[row], r_yaw[row], r_h[row], r_t[row], r_rssi[row],
+            r_rng[row], z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
+        )  # fmt: skip
+        if status == 0:
             ignored[row] = True
             continue
         accepted[row] = True
-        created[row] = not was_active
-        drone = row // n_slots
-        z[0], z[1], z[2], z[3] = o_vx[drone], o_vy[drone], r_vx[row], r_vy[row]
-        z[4], z[5], z[6], z[7] = r_yaw[row], o_yaw[drone], r_h[row], o_h[drone]
-        dt = r_t[row] - last_rx[row] if was_active else 0.0
-        dt = min(max(dt, 0.0), timeout)
-        rssi, rng = r_rssi[row], r_rng[row]
-        has_rssi, has_rng = math.isfinite(rssi), math.isfinite(rng)
-        # where a new filter starts (the own flight direction, the measured range)
-        dn, de = direction_ne[drone, 0], direction_ne[drone, 1]
-        if not one_metre and (math.isnan(dn) or math.isnan(de)):
-            dn, de = _towards_centre(centre, o_n[drone], o_e[drone])
-        if math.isnan(init_d):
-            if has_rng:
-                dist = rng
-            elif has_rssi:
-                dist = 10.0 ** ((pn - rssi) / (10.0 * gamma))
-            else:
-                dist = 1.0
-            if math.isnan(dist):
-                dist = 1.0
-            dist = min(max(dist, 0.1), max(diag, 0.1))
-        else:
-            dist = init_d
-        for k in range(K):
-            if K == 1:
-                xs, Ps = x[row], P[row]
-            else:
-                xs, Ps = hx[row, k], hP[row, k]
-            for a in range(10):
-                xp[a] = xs[a]
-                for b in range(10):
-                    Pc[a, b] = Ps[a, b]
-            if was_active:
-                predict_one(xp, Pc, dt, q)
-            else:
-                _start(xp, Pc, z, turns[k], dist, dn, de, o_yaw[drone], one_metre, pos_var, own_var)
-            ll = 0.0
-            if K > 1:
-                if has_rssi:
-                    ll += range_loglik_one(xp, Pc, KIND_RSSI, pn, gamma, rssi_var, rssi)
-                if has_rng:
-                    ll += range_loglik_one(xp, Pc, KIND_UWB, 0.0, 0.0, uwb_var, rng)
-            for a in range(10):
-                xc[a] = xp[a]
-            g = own_rows(xc, xp, Pc, u, z, own_var, math.inf)
-            if has_rssi:
-                g += range_row(xc, xp, Pc, u, KIND_RSSI, pn, gamma, rssi_var, rssi, gate)
-            if has_rng:
-                g += range_row(xc, xp, Pc, u, KIND_UWB, 0.0, 0.0, uwb_var, rng, gate)
-            bad = not healthy_one(xc, Pc, 1e4, 1e-6)
-            if bad:
-                _start(xc, Pc, z, turns[k], dist, dn, de, o_yaw[drone], one_metre, pos_var, own_var)
-            for a in range(10):
-                xs[a] = xc[a]
-                for b in range(10):
-                    Ps[a, b] = Pc[a, b]
-            gated_k[k] = g
-            was_reset[k] = bad
-            if K > 1:
-                if was_active:
-                    score[k] = hll[row, k] * math.exp(-dt / memory) + ll
-                else:
-                    score[k] = 0.0 + ll
-        if K == 1:
-            n_gated[row] = gated_k[0]
-            reset[row] = was_reset[0]
-        else:
-            any_reset = False
-            for k in range(K):
-                any_reset |= was_reset[k]
-            if any_reset:
-                low = score[0]
-                for k in range(1, K):  # numpy's min: NaN wins
-                    if math.isnan(low):
-                        break
-                    if math.isnan(score[k]) or score[k] < low:
-                        low = score[k]
-                for k in range(K):
-                    if was_reset[k]:
-                        score[k] = low
-            best = 0
-            for k in range(1, K):  # numpy's argmax: the first maximum, NaN wins
-                if math.isnan(score[best]):
-                    break
-                if score[k] > score[best] or math.isnan(score[k]):
-                    best = k
-            for k in range(K):
-                hll[row, k] = score[k]
-            x[row] = hx[row, best]
-            P[row] = hP[row, best]
-            n_gated[row] = gated_k[best]
-            reset[row] = any_reset
-        active[row] = True
-        last_rx[row] = r_t[row]
-        s_ = seq[row] % SEQ_MODULUS
-        last_seq[row] = s_ + SEQ_MODULUS if s_ < 0 else s_
+        created[row] = status == 2
+        n_gated[row] = g
+        reset[row] = bad
 
 
 @njit(**_JIT)
@@ -241,14 +281,105 @@ def _in_union(vx, vy, base, n_slots, use, apex, ca, sa, ch):
 
 
 @njit(**_JIT)
-def decide_paper(
-    pars, verts, inward, centre, sched, turn_c, turn_s, t_s,
-    x, active, last_rx, direction_ne,
+def _unit_or(vx, vy, fx, fy):
+    """`task._unit` of one vector: v / |v|, or the fallback (fx, fy) when |v| <= 1e-9."""
+    nrm = math.hypot(vx, vy)
+    if nrm > 1e-9:
+        return vx / max(nrm, 1e-12), vy / max(nrm, 1e-12)
+    return fx, fy
+
+
+@njit(**_JIT)
+def _walls_ok(tx, ty, c, s, near, inward):
+    """`task._wall_admissible` of one body-frame candidate: it approaches no near border."""
+    tn, te = c * tx - s * ty, s * tx + c * ty
+    for e in range(near.shape[0]):
+        if near[e] and tn * inward[e, 0] + te * inward[e, 1] < 0:
+            return False
+    return True
+
+
+@njit(**_JIT)
+def _n_inside(vx, vy, base, n_slots, use, apex, ca, sa, ch):
+    """How many active cones hold one velocity (`cones.inside_each(...).sum(-1)`)."""
+    n = 0
+    for j in range(n_slots):
+        s = base + j
+        if use[s] and _inside(vx, vy, apex[s, 0], apex[s, 1], ca[s], sa[s], ch[s]):
+            n += 1
+    return n
+
+
+@njit(**_JIT)
+def _combined(
+    m1, inc, cx, cy, pdn, pde, pn, pe, c, s, cn, sn, base, n_slots, use, apex, ca, sa, ch,
+    centre, verts, inward, near, v_nom, d_safe, max_esc, sched, turn_c, turn_s,
+):  # fmt: skip
+    """`task.decide`'s "combined" branch for one drone: (command x, y, rule, rejections)."""
+    if not (m1 or inc or _in_union(cx, cy, base, n_slots, use, apex, ca, sa, ch)):
+        return cx, cy, 0, 0
+    if m1:
+        sn_, se_ = _towards_centre(centre, pn, pe)
+    else:
+        sn_, se_ = pdn, pde
+    bx, by = cn * sn_ - sn * se_, sn * sn_ + cn * se_  # the start direction, body frame
+    nrm = math.hypot(bx, by)
+    if nrm > 1e-12:
+        ux, uy = bx / max(nrm, 1e-12), by / max(nrm, 1e-12)
+    else:
+        ux, uy = 1.0, 0.0
+    for e in range(verts.shape[0]):
+        de = (pn - verts[e, 0]) * inward[e, 0] + (pe - verts[e, 1]) * inward[e, 1]
+        near[e] = de < d_safe
+    s0 = min(v_nom, max_esc)
+    m = turn_c.shape[0]
+    rej = 0
+    for lv in range(sched.shape[0] + 1):  # cone-free and wall-respecting, level-major
+        if lv == 0:
+            speed = s0
+        else:
+            speed = sched[lv - 1]
+            if not (speed > s0 and speed <= max_esc + 1e-12):
+                continue
+        for k in range(m):
+            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
+            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            if _walls_ok(tx, ty, c, s, near, inward) and not _in_union(
+                tx, ty, base, n_slots, use, apex, ca, sa, ch
+            ):
+                return tx, ty, 1 if m1 else 2, rej
+            rej += 1
+    # boxed in: the first wall-respecting candidate in the fewest cones (stop if none)
+    best = -1
+    vx, vy = 0.0, 0.0
+    for lv in range(sched.shape[0] + 1):
+        if lv == 0:
+            speed = s0
+        else:
+            speed = sched[lv - 1]
+            if not (speed > s0 and speed <= max_esc + 1e-12):
+                continue
+        for k in range(m):
+            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
+            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            if _walls_ok(tx, ty, c, s, near, inward):
+                n_in = _n_inside(tx, ty, base, n_slots, use, apex, ca, sa, ch)
+                if best < 0 or n_in < best:
+                    best, vx, vy = n_in, tx, ty
+    return vx, vy, 3, rej
+
+
+@njit(**_JIT)
+def decide(
+    pars, verts, inward, centre, sched, turn_c, turn_s, t_s, combined,
+    x, active, last_rx, direction_ne, margin,
     o_vx, o_vy, o_yaw, o_n, o_e,
     cmd, rule, new_dir, n_rej, wall_d, in_cones, rel_pos, rng_out, axis, alpha,
 ):  # fmt: skip
-    """`brain.decide_step` with the paper policy for every drone; `pars`: [timeout, radius,
-    eps, kappa, avoidance, v_nominal, d_safe, max command speed, max escape speed]."""
+    """`brain.decide_step` with the "paper" or (`combined`) the "combined" policy for every
+    drone; `pars`: [timeout, radius, eps, kappa, avoidance, v_nominal, d_safe, max command
+    speed, max escape speed]; `margin` (per slot, m) widens each cone as if the two radii
+    were that much larger (eq. 12: 2r + margin; zeros: the paper's cones)."""
     timeout, radius, eps, kappa = pars[0], pars[1], pars[2], pars[3]
     avoid, v_nom, d_safe, limit, max_esc = pars[4] > 0, pars[5], pars[6], pars[7], pars[8]
     n_drones = o_vx.shape[0]
@@ -259,6 +390,7 @@ def decide_paper(
     sa = np.empty(n_s)
     ch = np.empty(n_s)
     use = np.empty(n_s, dtype=np.bool_)
+    near = np.empty(verts.shape[0], dtype=np.bool_)
     m = turn_c.shape[0]
     for s in range(n_s):
         age = min(max(t_s - last_rx[s], 0.0), timeout) if active[s] else 0.0
@@ -270,7 +402,7 @@ def decide_paper(
         rel_pos[s, 0], rel_pos[s, 1] = px, py
         rng_out[s] = rho
         r = max(rho, 1e-6)
-        a = 2.0 * math.atan(max(2.0 * radius + r + eps, 0.0) / (kappa * r))
+        a = 2.0 * math.atan(max(2.0 * radius + margin[s] + r + eps, 0.0) / (kappa * r))
         alpha[s] = a
         ax = math.atan2(py, px)
         axis[s] = ax
@@ -283,11 +415,7 @@ def decide_paper(
         pdn, pde = direction_ne[dr, 0], direction_ne[dr, 1]
         if math.isnan(pdn) or math.isnan(pde):
             pdn, pde = _towards_centre(centre, pn, pe)
-        nrm = math.hypot(pdn, pde)  # task._unit
-        if nrm > 1e-9:
-            pdn, pde = pdn / max(nrm, 1e-12), pde / max(nrm, 1e-12)
-        else:
-            pdn, pde = 1.0, 0.0
+        pdn, pde = _unit_or(pdn, pde, 1.0, 0.0)
         c, s = math.cos(yaw), math.sin(yaw)
         cn, sn = math.cos(-yaw), math.sin(-yaw)
         vbx, vby = o_vx[dr], o_vy[dr]
@@ -308,53 +436,126 @@ def decide_paper(
         cy = v_nom * (sn * pdn + cn * pde)
         rl = 0
         rej = 0
-        if inc and not m1:
-            # escape search from the previous command at the nominal speed
-            nrm = math.hypot(cx, cy)
-            if nrm > 1e-12:
-                ux, uy = cx / max(nrm, 1e-12), cy / max(nrm, 1e-12)
-            else:
-                ux, uy = 1.0, 0.0
-            s0 = min(v_nom, max_esc)
-            found = False
-            for lv in range(sched.shape[0] + 1):
-                if lv == 0:
-                    speed = s0
+        if combined:
+            cx, cy, rl, rej = _combined(
+                m1, inc, cx, cy, pdn, pde, pn, pe, c, s, cn, sn, base, n_slots, use, apex, ca,
+                sa, ch, centre, verts, inward, near, v_nom, d_safe, max_esc, sched, turn_c,
+                turn_s,
+            )  # fmt: skip
+        else:
+            if inc and not m1:
+                # escape search from the previous command at the nominal speed
+                nrm = math.hypot(cx, cy)
+                if nrm > 1e-12:
+                    ux, uy = cx / max(nrm, 1e-12), cy / max(nrm, 1e-12)
                 else:
-                    speed = sched[lv - 1]
-                    if not (speed > s0 and speed <= max_esc + 1e-12):
-                        continue
-                for k in range(m):
-                    tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-                    ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
-                    if _in_union(tx, ty, base, n_slots, use, apex, ca, sa, ch):
-                        rej += 1
+                    ux, uy = 1.0, 0.0
+                s0 = min(v_nom, max_esc)
+                found = False
+                for lv in range(sched.shape[0] + 1):
+                    if lv == 0:
+                        speed = s0
                     else:
-                        found = True
-                        cx, cy = tx, ty
+                        speed = sched[lv - 1]
+                        if not (speed > s0 and speed <= max_esc + 1e-12):
+                            continue
+                    for k in range(m):
+                        tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
+                        ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+                        if _in_union(tx, ty, base, n_slots, use, apex, ca, sa, ch):
+                            rej += 1
+                        else:
+                            found = True
+                            cx, cy = tx, ty
+                            break
+                    if found:
                         break
                 if found:
-                    break
-            if found:
-                rl = 2
-            else:
-                rl = 3
-                cx, cy = 0.0, 0.0
-        if m1:
-            tn, te = _towards_centre(centre, pn, pe)
-            cx = v_nom * (cn * tn - sn * te)
-            cy = v_nom * (sn * tn + cn * te)
-            rl = 1
+                    rl = 2
+                else:
+                    rl = 3
+                    cx, cy = 0.0, 0.0
+            if m1:
+                tn, te = _towards_centre(centre, pn, pe)
+                cx = v_nom * (cn * tn - sn * te)
+                cy = v_nom * (sn * tn + cn * te)
+                rl = 1
         n_rej[dr] = rej
         rule[dr] = rl
         dn_, de_ = c * cx - s * cy, s * cx + c * cy  # remembered direction (task._unit)
-        nrm = math.hypot(dn_, de_)
-        if nrm > 1e-9:
-            new_dir[dr, 0], new_dir[dr, 1] = dn_ / max(nrm, 1e-12), de_ / max(nrm, 1e-12)
-        else:
-            new_dir[dr, 0], new_dir[dr, 1] = pdn, pde
+        new_dir[dr, 0], new_dir[dr, 1] = _unit_or(dn_, de_, pdn, pde)
         speed = math.hypot(cx, cy)
         if speed > limit:
             f = limit / max(speed, 1e-12)
             cx, cy = cx * f, cy * f
         cmd[dr, 0], cmd[dr, 1] = cx, cy
+
+
+@njit(**_JIT)
+def step_one(
+    pars, own_var, q, centre, turns, dpars, verts, inward, sched, turn_c, turn_s, opts,
+    x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
+    own, t_s, rec_i, rec_f, margin,
+    out_slot, out_f, out_i, out_b,
+):  # fmt: skip
+    """One single Brain's whole step (`Brain.step` on the kernels): expire, every reception in
+    order, decide; the state arrays are updated in place.
+
+    `opts` = [K, one_metre, turning, combined]; `own` = [vx, vy, yaw, height, north, east,
+    yaw rate]; receptions in the order to ingest them: `rec_i` (R, 2) = [slot, seq], `rec_f`
+    (R, 7) = [vx, vy, yaw, height, rx time, RSSI, range] (NaN: not measured). Processing them
+    one by one in time order is `Brain`'s rounds (at most one per slot each, oldest first):
+    slots do not interact in the ingest. Out: `out_slot` (S, 8) = [rel_pos x, y, range,
+    bearing, alpha, rel_vel x, y, last rx]; `out_f` = [cmd x, y, wall distance]; `out_i` =
+    [rule, rejected, in cones, accepted, ignored, gated, reset]; `out_b` (2, S) = [created,
+    freed]."""
+    K, one_metre, turning, combined = opts[0], opts[1] != 0, opts[2] != 0, opts[3] != 0
+    timeout = pars[0]
+    n_s = active.shape[0]
+    created, freed = out_b[0], out_b[1]
+    for s in range(n_s):  # expire
+        created[s] = False
+        freed[s] = active[s] and (t_s - last_rx[s]) > timeout
+        if freed[s]:
+            active[s] = False
+    z, xp, xc, u, Pc, F, A, score, was_reset, gated_k = _scratch(K)
+    n_acc = n_ign = n_gated = n_reset = 0
+    for r in range(rec_i.shape[0]):
+        row = rec_i[r, 0]
+        status, g, bad = _ingest_row(
+            pars, own_var, q, centre, K, one_metre, turns, turning,
+            x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
+            0, row, own[0], own[1], own[2], own[3], own[4], own[5], own[6],
+            rec_i[r, 1], rec_f[r, 0], rec_f[r, 1], rec_f[r, 2], rec_f[r, 3], rec_f[r, 4],
+            rec_f[r, 5], rec_f[r, 6], z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
+        )  # fmt: skip
+        if status == 0:
+            n_ign += 1
+            continue
+        n_acc += 1
+        n_gated += g
+        n_reset += 1 if bad else 0
+        if status == 2:
+            created[row] = True
+    cmd = np.empty((1, 2))
+    rule = np.empty(1, dtype=np.int8)
+    n_rej = np.empty(1, dtype=np.int64)
+    in_c = np.empty(1, dtype=np.bool_)
+    rel_pos = np.empty((n_s, 2))
+    rng = np.empty(n_s)
+    axis = np.empty(n_s)
+    alpha = np.empty(n_s)
+    decide(
+        dpars, verts, inward, centre, sched, turn_c, turn_s, t_s, combined,
+        x, active, last_rx, direction_ne, margin,
+        own[0:1], own[1:2], own[2:3], own[4:5], own[5:6],
+        cmd, rule, direction_ne, n_rej, out_f[2:3], in_c, rel_pos, rng, axis, alpha,
+    )  # fmt: skip
+    for s in range(n_s):
+        out_slot[s, 0], out_slot[s, 1] = rel_pos[s, 0], rel_pos[s, 1]
+        out_slot[s, 2], out_slot[s, 3], out_slot[s, 4] = rng[s], axis[s], alpha[s]
+        out_slot[s, 5], out_slot[s, 6] = x[s, VX_JRI], x[s, VY_JRI]
+        out_slot[s, 7] = last_rx[s]
+    out_f[0], out_f[1] = cmd[0, 0], cmd[0, 1]
+    out_i[0], out_i[1], out_i[2] = rule[0], n_rej[0], 1 if in_c[0] else 0
+    out_i[3], out_i[4], out_i[5], out_i[6] = n_acc, n_ign, n_gated, n_reset

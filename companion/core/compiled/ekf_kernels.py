@@ -46,6 +46,53 @@ def predict_one(xp, Pc, dt, q):
 
 
 @njit(**_JIT)
+def predict_turning_one(xp, Pc, dt, omega, q, F, A):
+    """In place: `models.TurningProcessModel` by dt with the own yaw rate `omega` (the
+    neighbour's taken as 0): x <- F x, psi_i += omega dt; P <- F P F^T, symmetrised, + Q.
+
+    The operations of `brain._turning_predict` (F built as `TurningProcessModel.jacobian`);
+    `F` and `A` are (10, 10) scratch."""
+    th = omega * dt
+    c, s = math.cos(th), math.sin(th)
+    for a in range(10):
+        for b in range(10):
+            F[a, b] = 0.0
+        F[a, a] = 1.0
+    for a, b in ((X, Y), (VX_I, VY_I), (VX_JRI, VY_JRI)):
+        F[a, a], F[a, b], F[b, a], F[b, b] = c, s, -s, c
+    F[X, VX_I], F[X, VY_I] = -1.0 * dt * c, -1.0 * dt * s
+    F[Y, VX_I], F[Y, VY_I] = 1.0 * dt * s, -1.0 * dt * c
+    F[X, VX_JRI], F[X, VY_JRI] = dt * c, dt * s
+    F[Y, VX_JRI], F[Y, VY_JRI] = -dt * s, dt * c
+    for a in range(10):  # x <- F x (A's first row as the scratch vector)
+        acc = 0.0
+        for b in range(10):
+            acc += F[a, b] * xp[b]
+        A[0, a] = acc
+    for a in range(10):
+        xp[a] = A[0, a]
+    xp[PSI_I] += omega * dt
+    for a in range(10):  # A = F P
+        for b in range(10):
+            acc = 0.0
+            for k in range(10):
+                acc += F[a, k] * Pc[k, b]
+            A[a, b] = acc
+    for a in range(10):  # P = A F^T
+        for b in range(10):
+            acc = 0.0
+            for k in range(10):
+                acc += A[a, k] * F[b, k]
+            Pc[a, b] = acc
+    for a in range(10):
+        for b in range(a + 1, 10):
+            m = 0.5 * (Pc[a, b] + Pc[b, a])
+            Pc[a, b] = m
+            Pc[b, a] = m
+        Pc[a, a] = 0.5 * (Pc[a, a] + Pc[a, a]) + q[a]
+
+
+@njit(**_JIT)
 def _apply_unit(xc, xp, Pc, u, col, e, r, gate):
     """One unit row (h = e_col): returns 1 if the gate dropped it, else applies it."""
     for a in range(10):

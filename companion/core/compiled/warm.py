@@ -36,8 +36,22 @@ def run_brain() -> None:
     from companion.core.types import NeighbourMessage, OwnState, Reception
 
     for k in (1, 2):
-        brain = Brain(BrainParams(hypotheses=k), own_id=0)
+        brain = Brain(BrainParams(hypotheses=k), own_id=0)  # the fused single-Brain step
         own = OwnState(0.0, 0.1, 0.0, 0.0, 1.0, 1.0, 1.0)
         for t in (0.0, 0.2):
             msg = NeighbourMessage(1, int(t * 10) + 1, 0.0, 0.1, 0.5, 1.0)
             brain.step(t, own, [Reception(msg, t, rssi_dbm=-65.0, range_m=1.5)])
+    run_batch()
+
+
+def run_batch() -> None:
+    """One `BatchBrain` step (the simulator's batched ingest and decision kernels)."""
+    from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
+
+    for k in (1, 2):
+        brain = BatchBrain(BrainParams(hypotheses=k), (1, 2), 1)
+        own = OwnArrays(*(np.full((1, 2), v) for v in (0.0, 0.1, 0.0, 1.0, 1.0, 1.0)))
+        rx = ReceptionArrays.empty((1, 2), 1)._replace(
+            received=np.ones((1, 2, 1), bool), rssi_dbm=np.full((1, 2, 1), -65.0)
+        )
+        brain.step(0.0, own, rx)

@@ -6,8 +6,10 @@ slot, gated outliers, a neighbour on top of the drone, walls nearby) are flown o
 path; at every step the numpy Brain takes the same step from the same state, and the command, rule,
 rejections, filter states and slot bookkeeping must agree (1e-9 on floats, 1e-9 relative on the
 hypotheses' accumulated log-likelihoods, exactly on the rest), for one filter per neighbour and
-for K hypotheses, and for the batched kernel as the simulator drives it. Flown independently
-the two paths drift apart by rounding only (checked at 1e-6 over a whole paper encounter).
+for K hypotheses, for the "paper" and the "combined" policy, with the turning prediction
+(own yaw rate, `yaw_rate_model`) and without, and for the batched kernel as the simulator
+drives it. Flown independently the two paths drift apart by rounding only (checked at 1e-6
+over a whole paper encounter).
 
 With K hypotheses the scores of a new slot tie (a range does not tell the turned guesses
 apart; nor, later, mirror images), so which of the tied hypotheses is the estimate is decided
@@ -36,6 +38,12 @@ VARIANTS = {
     "hypotheses": replace(BASE, hypotheses=8),
     "gate_uwb_init": replace(BASE, gate_chi2=6.6, init_distance_m=1.5, hypotheses=3),
     "one_metre": replace(BASE, init_guess="one_metre", hypotheses=4),
+    "combined": replace(BASE, task=replace(BASE.task, policy="combined")),
+    "turning": replace(BASE, yaw_rate_model=True),
+    # the likely new default: K = 8, the combined policy, the turning prediction
+    "default": replace(
+        BASE, hypotheses=8, yaw_rate_model=True, task=replace(BASE.task, policy="combined")
+    ),
 }
 
 
@@ -77,6 +85,13 @@ def _encounter(seed: int, steps: int = 120, n_nb: int = 5):
     return out
 
 
+def _own_arrays(own: OwnState, yaw_rate_radps: float) -> OwnArrays:
+    return OwnArrays(
+        own.vx_body_mps, own.vy_body_mps, own.yaw_rad, own.height_m, own.north_m, own.east_m,
+        yaw_rate_radps,
+    )  # fmt: skip
+
+
 def _copy(state):
     return type(state)(*(None if a is None else a.copy() for a in state))
 
@@ -84,7 +99,7 @@ def _copy(state):
 def _compare_states(a, b):
     for name, x, y in zip(a._fields, a, b, strict=True):
         if x is None:
-            assert y is None or name in ("x", "P"), name
+            assert y is None or name in ("x", "P", "direction_ne"), name
         elif x.dtype.kind == "f":
             # the hypotheses' scores add log-likelihoods that reach -1e3: compared relatively
             rtol = 1e-9 if name == "hll" else 0.0
@@ -100,14 +115,22 @@ def test_single_brain_compiled_equals_numpy(variant, seed):
     fast, ref = Brain(params, 0), Brain(params, 0)
     rules = set()
     n_ties = n_compared = 0
-    for t, own, recs in _encounter(seed):
+    rates = np.random.default_rng(seed).normal(0.0, 0.6, 1000)
+    for k, (t, own, recs) in enumerate(_encounter(seed)):
         # the same step from the same state (a copy: a Brain updates its arrays in place)
         ref.state, ref._slot_of = _copy(fast.state), dict(fast._slot_of)
-        cmd, diag = fast.step(t, own, recs)
-        with compiled.use_numpy():
-            cmd_ref, diag_ref = ref.step(t, own, recs)
-        if params.hypotheses > 1:
-            _compare_states(fast.state._replace(x=None, P=None), ref.state._replace(x=None, P=None))
+        if params.yaw_rate_model:  # the own yaw rate as the daemon will pass it
+            own_a = _own_arrays(own, float(rates[k]))
+            cmd, diag = fast._step(t, own_a, recs)
+            with compiled.use_numpy():
+                cmd_ref, diag_ref = ref._step(t, own_a, recs)
+        else:
+            cmd, diag = fast.step(t, own, recs)
+            with compiled.use_numpy():
+                cmd_ref, diag_ref = ref.step(t, own, recs)
+        if params.hypotheses > 1:  # the command (and so its direction) follows the pick
+            untied = {"x": None, "P": None, "direction_ne": None}
+            _compare_states(fast.state._replace(**untied), ref.state._replace(**untied))
             if _tied_picks(fast.state, ref.state):
                 n_ties += 1
                 continue
@@ -165,17 +188,26 @@ def test_independent_paper_runs_agree_to_rounding():
     assert worst < 1e-6
 
 
-@pytest.mark.parametrize("gate", [None, 6.6])
-def test_batched_brain_compiled_equals_numpy(gate):
-    params = replace(BASE, gate_chi2=gate)  # one filter per neighbour: no ties to break
+BATCH_VARIANTS = {  # one filter per neighbour: no ties to break
+    "paper": BASE,
+    "gate": replace(BASE, gate_chi2=6.6),
+    "combined": VARIANTS["combined"],
+    "combined_turning": replace(VARIANTS["combined"], yaw_rate_model=True, gate_chi2=6.6),
+}
+
+
+@pytest.mark.parametrize("variant", list(BATCH_VARIANTS))
+def test_batched_brain_compiled_equals_numpy(variant):
+    params = BATCH_VARIANTS[variant]
     rng = np.random.default_rng(8)
     r, n = 6, 4
     fast, ref = BatchBrain(params, (r, n), n), BatchBrain(params, (r, n), n)
+    rules = set()
     for k in range(60):
         pos = rng.uniform(0.0, 4.0, (r, n, 2))
         own = OwnArrays(
             *rng.normal(0, 0.4, (2, r, n)), rng.uniform(-3, 3, (r, n)), np.ones((r, n)),
-            pos[..., 0], pos[..., 1],
+            pos[..., 0], pos[..., 1], rng.normal(0, 0.6, (r, n)),
         )  # fmt: skip
         d = np.maximum(np.linalg.norm(pos[:, None] - pos[:, :, None], axis=-1), 0.05)
         heard = ~np.eye(n, dtype=bool) & (rng.random((r, n, n)) < 0.8)
@@ -190,6 +222,7 @@ def test_batched_brain_compiled_equals_numpy(gate):
         with compiled.use_numpy():
             out_ref = ref.step(0.2 * k, own, rx)
         np.testing.assert_array_equal(out.rule, out_ref.rule)
+        rules.update(out.rule.ravel().tolist())
         np.testing.assert_allclose(out.command_body_mps, out_ref.command_body_mps, atol=1e-9)
         for name, a, b in zip(
             *(out.diagnostics._fields, out.diagnostics, out_ref.diagnostics), strict=True
@@ -204,6 +237,55 @@ def test_batched_brain_compiled_equals_numpy(gate):
             fast.select([0, 2, 3, 5])
             ref.select([0, 2, 3, 5])
             r = 4
+    assert len(rules) >= 3  # several rules were compared, not one
+
+
+def test_turning_prediction_is_used_and_differs_from_eq_4():
+    """The compiled turning prediction is the turning one (not eq. 4 under another name)."""
+    params = VARIANTS["turning"]
+    turning, plain = Brain(params, 0), Brain(replace(params, yaw_rate_model=False), 0)
+    for t, own, recs in _encounter(5, steps=20):
+        turning._step(t, _own_arrays(own, 0.8), recs)
+        plain._step(t, _own_arrays(own, 0.8), recs)
+    assert np.abs(turning.state.x - plain.state.x).max() > 1e-3
+
+
+@pytest.mark.parametrize("policy", ["paper", "combined"])
+def test_cone_margin_widens_each_cone_as_a_larger_radius(policy):
+    """The compiled decision's per-neighbour margin is added to 2r in eq. 12: a margin m is
+    the numpy reference with the radius r + m / 2 (epsilon given, so it does not move)."""
+    from companion.core.brain import decide_step, initial_state
+    from companion.core.compiled import brain_glue
+    from companion.core.cones import ConeParams, expansion_angle_rad
+
+    cones = ConeParams(radius_m=0.1, epsilon_alpha_m=0.4)
+    params = replace(BASE, cones=cones, task=replace(BASE.task, policy=policy))
+    rng = np.random.default_rng(3)
+    r, s = 50, 4
+    state = initial_state((r,), s)._replace(
+        x=rng.normal(0, 0.8, (r, s, 10)), active=rng.random((r, s)) < 0.8,
+        last_rx_s=np.zeros((r, s)),
+    )  # fmt: skip
+    pos = rng.uniform(0.0, 4.0, (r, 2))
+    own = OwnArrays(*rng.normal(0, 0.4, (2, r)), rng.uniform(-3, 3, r), np.ones(r), *pos.T)
+    per_slot = rng.uniform(0.0, 0.6, (r, s))
+    _, _, _, info = brain_glue.decide_step(params, state, 0.1, own, cone_margin_m=per_slot)
+    for m in (0.0, 0.3):
+        wide = replace(params, cones=replace(cones, radius_m=0.1 + m / 2))
+        with compiled.use_numpy():
+            st_ref, cmd_ref, rule_ref, info_ref = decide_step(wide, state, 0.1, own)
+        st, cmd, rule, info_m = brain_glue.decide_step(
+            params, state, 0.1, own, cone_margin_m=np.full((r, s), m)
+        )
+        np.testing.assert_array_equal(rule, rule_ref)
+        np.testing.assert_allclose(cmd, cmd_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(st.direction_ne, st_ref.direction_ne, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(info_m["n_rejected"], info_ref["n_rejected"])
+        np.testing.assert_allclose(info_m["cone_alpha_rad"], info_ref["cone_alpha_rad"], atol=1e-12)
+        # each slot's own margin: its cone is that of the radius r + margin / 2
+        want = expansion_angle_rad(info["range_m"], 0.1 + per_slot / 2, 0.4, cones.kappa_alpha)
+        np.testing.assert_allclose(info["cone_alpha_rad"], want, rtol=0, atol=1e-12)
+        assert len(set(rule_ref.tolist())) >= 2
 
 
 def test_models_the_kernels_do_not_know_take_the_numpy_path():
