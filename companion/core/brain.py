@@ -35,10 +35,11 @@ north/east position (for the wall rule). Estimates are in the own body frame at 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import operator
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
@@ -791,8 +792,7 @@ class Brain:
                 freed_ids = tuple(by_slot[s] for s in freed_slots if s in by_slot)
                 for sid in freed_ids:
                     del slot_of[sid]
-        rec_i: list[tuple[int, int]] = []
-        rec_f: list[tuple[float, ...]] = []
+        rec: list[float] = []  # 9 numbers per reception (seq < 2**32: exact in a float)
         n_ignored = n_no_slot = 0
         nan = math.nan
         for r in sorted(receptions, key=_rx_time) if len(receptions) > 1 else receptions:
@@ -809,17 +809,13 @@ class Brain:
                     n_no_slot += 1
                     continue
                 slot_of[sid] = slot
-            rec_i.append((slot, m.seq))
             rssi, rng = r.rssi_dbm, r.range_m
-            rec_f.append((
-                m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s,
+            rec += (
+                slot, m.seq, m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s,
                 nan if rssi is None else rssi, nan if rng is None else rng,
-            ))  # fmt: skip
-        if rec_i:
-            ri, rf = np.array(rec_i, dtype=np.int64), np.array(rec_f, dtype=float)
-        else:
-            ri, rf = _NO_REC_I, _NO_REC_F
-        slots, out_f, out_i, created_mask, _ = single.run(p, state, t_s, own_a, ri, rf)
+            )  # fmt: skip
+        rec_a = np.array(rec, dtype=float).reshape(-1, 9) if rec else _NO_REC
+        slots, out_f, out_i, created_mask = single.run(p, state, t_s, own_a, rec_a)
         by_slot = {s: i for i, s in slot_of.items()}
         created = tuple(by_slot[s] for s in range(n_slots) if created_mask[s])
         active = state.active.tolist()
@@ -827,35 +823,43 @@ class Brain:
             del slot_of[sid]  # a sender whose first message was dropped holds no slot
         x_all, P_all = state.x.copy(), state.P.copy()  # the diagnostics' own copy
         neighbours = tuple([
-            NeighbourDiagnostics(
+            _neighbour(
                 sid, s, x_all[s], P_all[s], (row[0], row[1]), (row[5], row[6]), row[2], row[3],
                 row[4], row[7],
             )
             for sid, s in sorted(slot_of.items(), key=_by_slot)
             for row in (slots[s],)
         ])  # fmt: skip
-        rule_e = Rule(out_i[0])
-        diag = BrainDiagnostics(
-            t_s=float(t_s),
-            rule=rule_e,
-            n_rejected=out_i[1],
-            wall_distance_m=out_f[2],
-            velocity_in_cones=bool(out_i[2]),
-            neighbours=neighbours,
-            created=created,
-            freed=freed_ids,
-            n_accepted=out_i[3],
-            n_ignored=n_ignored + out_i[4],
-            n_no_slot=n_no_slot,
-            n_gated=out_i[5],
-            n_reset=out_i[6],
-        )
+        rule_e = _RULES[out_i[0]]
+        diag = _brain_diagnostics(
+            float(t_s), rule_e, out_i[1], out_f[2], bool(out_i[2]), neighbours, created,
+            freed_ids, out_i[3], n_ignored + out_i[4], n_no_slot, out_i[5], out_i[6],
+        )  # fmt: skip
         return VelocityCommand(out_f[0], out_f[1], rule_e), diag
 
 
 _by_slot = operator.itemgetter(1)  #: sort (sender id, slot) pairs by slot
-_NO_REC_I = np.empty((0, 2), dtype=np.int64)
-_NO_REC_F = np.empty((0, 7))
+_NO_REC = np.empty((0, 9))
+_RULES = tuple(Rule(i) for i in range(len(Rule)))
+
+
+def _slot_constructor(cls: type) -> Callable[..., object]:
+    """A positional constructor of a frozen slots dataclass that sets its slots directly.
+
+    The dataclass's own `__init__` sets every field through `object.__setattr__` (it must
+    get past the frozen `__setattr__`); setting the slot descriptors is the same object at
+    about a third of the cost, which counts for the diagnostics built at every step (one per
+    neighbour). Every field is given (no defaults, no `__post_init__`: these have none)."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    env: dict[str, object] = {"new": object.__new__, "cls": cls}
+    env.update({f"set_{n}": cls.__dict__[n].__set__ for n in names})
+    body = "".join(f"    set_{n}(obj, {n})\n" for n in names)  # unrolled, as dataclasses does
+    exec(f"def make({', '.join(names)}):\n    obj = new(cls)\n{body}    return obj\n", env)
+    return env["make"]  # type: ignore[return-value]
+
+
+_neighbour = _slot_constructor(NeighbourDiagnostics)
+_brain_diagnostics = _slot_constructor(BrainDiagnostics)
 
 
 def _rx_time(r: Reception) -> float:

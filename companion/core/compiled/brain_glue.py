@@ -29,6 +29,10 @@ class _Consts(NamedTuple):
     sched: NDArray[np.float64]
     turn_c: NDArray[np.float64]
     turn_s: NDArray[np.float64]
+    #: all of the above but the edges in one array, and the edges (2, E, 2), for `step_one`
+    packed: NDArray[np.float64]
+    edges: NDArray[np.float64]
+    sizes: tuple[int, int, int]  #: turns, escape speeds, headings in `packed`
 
 
 _CONSTS: dict[int, tuple[object, _Consts]] = {}
@@ -101,7 +105,7 @@ def _consts(params) -> _Consts:
     )
     angles = math.radians(cp.step_deg) * np.arange(cp.n_headings)
     verts, inward = task.arena._edges
-    consts = _Consts(
+    parts = (
         ingest_pars,
         np.array(m.own.noise_var, dtype=float),
         np.array(m.process.noise_var, dtype=float),
@@ -113,6 +117,13 @@ def _consts(params) -> _Consts:
         np.array(cp.escape_speeds_mps, dtype=float),
         np.cos(angles),
         np.sin(angles),
+    )
+    order = (0, 5, 1, 2, 3, 4, 8, 9, 10)  # step_one's layout of `packed`
+    consts = _Consts(
+        *parts,
+        np.concatenate([parts[i] for i in order]),
+        np.ascontiguousarray(np.stack([parts[6], parts[7]])),
+        (parts[4].size, parts[8].size, parts[9].size),
     )
     if len(_CONSTS) > 64:
         _CONSTS.clear()
@@ -304,48 +315,47 @@ class SingleStep:
     lists, one conversion each, for the diagnostics.
     """
 
-    __slots__ = ("n_slots", "own", "out_slot", "out_f", "out_i", "out_b", "opts", "margin")
+    __slots__ = ("n_slots", "inp", "out_slot", "out_f", "out_i", "out_b", "opts", "margin")
 
     def __init__(self, n_slots: int) -> None:
         self.n_slots = n_slots
-        self.own = np.zeros(7)
+        self.inp = np.zeros(8)
         self.out_slot = np.empty((n_slots, 8))
         self.out_f = np.empty(3)
         self.out_i = np.empty(7, dtype=np.int64)
         self.out_b = np.empty((2, n_slots), dtype=bool)
-        self.opts = np.empty(4, dtype=np.int64)
+        self.opts = np.empty(7, dtype=np.int64)
         self.margin = np.zeros(n_slots)
 
-    def run(self, params, state, t_s: float, own, rec_i: NDArray, rec_f: NDArray):
-        """Step `state` (updated in place) by the receptions `rec_i`, `rec_f` (see
+    def run(self, params, state, t_s: float, own, rec: NDArray):
+        """Step `state` (updated in place) by the receptions `rec` (R, 9) (see
         `brain_kernels.step_one`); returns (per-slot rows, [cmd x, y, wall distance],
-        [rule, rejected, in cones, accepted, ignored, gated, reset], created, freed)."""
+        [rule, rejected, in cones, accepted, ignored, gated, reset], created)."""
         c = _consts(params)
         K = params.hypotheses
-        o = self.own
-        o[0], o[1], o[2], o[3], o[4], o[5] = own[:6]
+        inp = self.inp
+        inp[0], inp[1], inp[2], inp[3], inp[4], inp[5] = own[:6]
         turning = _turning(params, own)
-        o[6] = own.yaw_rate_radps if turning else 0.0
+        inp[6] = own.yaw_rate_radps if turning else 0.0
+        inp[7] = t_s
         opts = self.opts
         opts[0], opts[1] = K, params.init_guess == "one_metre"
         opts[2], opts[3] = turning, params.task.policy == "combined"
+        opts[4], opts[5], opts[6] = c.sizes
         if K > 1:
             hx, hP, hll = state.hx, state.hP, state.hll
         else:
             hx, hP, hll = _NO_H, _NO_HP, _NO_HLL
         bk.step_one(
-            c.ingest_pars, c.own_var, c.q, c.centre, c.turns, c.decide_pars, c.verts, c.inward,
-            c.sched, c.turn_c, c.turn_s, opts, state.x, state.P, state.active, state.last_rx_s,
+            c.packed, c.edges, opts, state.x, state.P, state.active, state.last_rx_s,
             state.last_seq, state.direction_ne.reshape(1, 2), hx, hP, hll,
-            o, float(t_s), rec_i, rec_f, self.margin,
-            self.out_slot, self.out_f, self.out_i, self.out_b,
+            inp, rec, self.margin, self.out_slot, self.out_f, self.out_i, self.out_b,
         )  # fmt: skip
         return (
             self.out_slot.tolist(),
             self.out_f.tolist(),
             self.out_i.tolist(),
             self.out_b[0].tolist(),
-            self.out_b[1].tolist(),
         )
 
 

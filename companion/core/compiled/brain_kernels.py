@@ -493,23 +493,35 @@ def decide(
 
 @njit(**_JIT)
 def step_one(
-    pars, own_var, q, centre, turns, dpars, verts, inward, sched, turn_c, turn_s, opts,
-    x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
-    own, t_s, rec_i, rec_f, margin,
-    out_slot, out_f, out_i, out_b,
+    cf, edges, opts, x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
+    inp, rec, margin, out_slot, out_f, out_i, out_b,
 ):  # fmt: skip
     """One single Brain's whole step (`Brain.step` on the kernels): expire, every reception in
-    order, decide; the state arrays are updated in place.
+    order, decide; the state arrays are updated in place. Few arguments: each costs the call
+    a fraction of a microsecond.
 
-    `opts` = [K, one_metre, turning, combined]; `own` = [vx, vy, yaw, height, north, east,
-    yaw rate]; receptions in the order to ingest them: `rec_i` (R, 2) = [slot, seq], `rec_f`
-    (R, 7) = [vx, vy, yaw, height, rx time, RSSI, range] (NaN: not measured). Processing them
-    one by one in time order is `Brain`'s rounds (at most one per slot each, oldest first):
-    slots do not interact in the ingest. Out: `out_slot` (S, 8) = [rel_pos x, y, range,
-    bearing, alpha, rel_vel x, y, last rx]; `out_f` = [cmd x, y, wall distance]; `out_i` =
-    [rule, rejected, in cones, accepted, ignored, gated, reset]; `out_b` (2, S) = [created,
-    freed]."""
+    `cf` packs the constants: ingest `pars` (10, see `ingest`), decision `pars` (9, see
+    `decide`), own-state noise (8), Q (10), arena centre (2), then the hypotheses' turns, the
+    escape speeds and the cos and sin of the search's turns (sizes in `opts`); `edges` (2, E,
+    2) = the arena's vertices and inward normals. `opts` = [K, one_metre, turning, combined,
+    n turns, n speeds, n headings]. `inp` = [vx, vy, yaw, height, north, east, yaw rate, t].
+    `rec` (R, 9) = [slot, seq, vx, vy, yaw, height, rx time, RSSI, range] (NaN: not measured),
+    in the order to ingest them: one by one in time order is `Brain`'s rounds (at most one per
+    slot each, oldest first), as slots do not interact in the ingest. Out: `out_slot` (S, 8) =
+    [rel_pos x, y, range, bearing, alpha, rel_vel x, y, last rx]; `out_f` = [cmd x, y, wall
+    distance]; `out_i` = [rule, rejected, in cones, accepted, ignored, gated, reset]; `out_b`
+    (2, S) = [created, freed]."""
     K, one_metre, turning, combined = opts[0], opts[1] != 0, opts[2] != 0, opts[3] != 0
+    nt, n_sched, m = opts[4], opts[5], opts[6]
+    pars, dpars, own_var, q, centre = cf[0:10], cf[10:19], cf[19:27], cf[27:37], cf[37:39]
+    o = 39
+    turns = cf[o : o + nt]
+    o += nt
+    sched = cf[o : o + n_sched]
+    o += n_sched
+    turn_c = cf[o : o + m]
+    turn_s = cf[o + m : o + 2 * m]
+    t_s = inp[7]
     timeout = pars[0]
     n_s = active.shape[0]
     created, freed = out_b[0], out_b[1]
@@ -520,14 +532,14 @@ def step_one(
             active[s] = False
     z, xp, xc, u, Pc, F, A, score, was_reset, gated_k = _scratch(K)
     n_acc = n_ign = n_gated = n_reset = 0
-    for r in range(rec_i.shape[0]):
-        row = rec_i[r, 0]
+    for r in range(rec.shape[0]):
+        row = int(rec[r, 0])
         status, g, bad = _ingest_row(
             pars, own_var, q, centre, K, one_metre, turns, turning,
             x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
-            0, row, own[0], own[1], own[2], own[3], own[4], own[5], own[6],
-            rec_i[r, 1], rec_f[r, 0], rec_f[r, 1], rec_f[r, 2], rec_f[r, 3], rec_f[r, 4],
-            rec_f[r, 5], rec_f[r, 6], z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
+            0, row, inp[0], inp[1], inp[2], inp[3], inp[4], inp[5], inp[6],
+            np.int64(rec[r, 1]), rec[r, 2], rec[r, 3], rec[r, 4], rec[r, 5], rec[r, 6],
+            rec[r, 7], rec[r, 8], z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
         )  # fmt: skip
         if status == 0:
             n_ign += 1
@@ -546,9 +558,9 @@ def step_one(
     axis = np.empty(n_s)
     alpha = np.empty(n_s)
     decide(
-        dpars, verts, inward, centre, sched, turn_c, turn_s, t_s, combined,
+        dpars, edges[0], edges[1], centre, sched, turn_c, turn_s, t_s, combined,
         x, active, last_rx, direction_ne, margin,
-        own[0:1], own[1:2], own[2:3], own[4:5], own[5:6],
+        inp[0:1], inp[1:2], inp[2:3], inp[4:5], inp[5:6],
         cmd, rule, direction_ne, n_rej, out_f[2:3], in_c, rel_pos, rng, axis, alpha,
     )  # fmt: skip
     for s in range(n_s):
