@@ -328,19 +328,24 @@ def _initial_rows(
 
 
 def ingest(
-    params: BrainParams, state: BrainState, own: OwnArrays, rx: ReceptionArrays
+    params: BrainParams,
+    state: BrainState,
+    own: OwnArrays,
+    rx: ReceptionArrays,
+    inplace: bool = False,
 ) -> tuple[BrainState, dict[str, NDArray]]:
     """EKF predict/update for the slots with an acceptable reception (see the module docstring).
 
     Only the accepted filters are worked: they are gathered into a flat batch, predicted and
     updated there, and scattered back; a filter is initialised only when its slot is new (or
-    the health check resets it). With the compiled kernels in use the same is done in one call.
+    the health check resets it). With the compiled kernels in use the same is done in one call;
+    `inplace` lets it update the arrays of `state` where they stand (the caller owns them).
     """
     if compiled.enabled():
         from companion.core.compiled import brain_glue
 
         if brain_glue.supported(params):
-            return brain_glue.ingest(params, state, own, rx)
+            return brain_glue.ingest(params, state, own, rx, inplace=inplace)
     models = params.models
     shape = state.active.shape
     received = np.broadcast_to(np.asarray(rx.received, dtype=bool), shape)
@@ -575,7 +580,14 @@ def decide_step(
 
 
 class BatchBrain:
-    """Many Brains stepped together; slot indices are the caller's (see the module docstring)."""
+    """Many Brains stepped together; slot indices are the caller's (see the module docstring).
+
+    On the compiled path a step updates the filters of its state in place (no copy of every
+    filter per step) while the BatchBrain owns them: from its own start or `select` until
+    someone reads or sets `state`, after which the next step works on copies and owns those.
+    The diagnostics' `x`, `P`, `active` and `rel_vel_body_mps` are views of the state: valid
+    until the next step (copy them to keep them).
+    """
 
     def __init__(self, params: BrainParams, batch_shape: tuple[int, ...], n_slots: int) -> None:
         if not n_slots >= 1:
@@ -583,14 +595,29 @@ class BatchBrain:
         self.params = params
         self.batch_shape = tuple(batch_shape)
         self.n_slots = int(n_slots)
-        self.state = initial_state(self.batch_shape, self.n_slots, params.hypotheses)
+        self._state = initial_state(self.batch_shape, self.n_slots, params.hypotheses)
+        self._owned = True  #: no one else holds the state's arrays: a step may update them
+
+    @property
+    def state(self) -> BrainState:
+        """The whole memory (the caller may keep it: the next step then works on copies)."""
+        self._owned = False
+        return self._state
+
+    @state.setter
+    def state(self, state: BrainState) -> None:
+        self._state = state
+        self._owned = False
 
     def step(self, t_s: float, own: OwnArrays, rx: ReceptionArrays) -> BatchOutput:
         """Expire, ingest this step's receptions, decide; returns command, rule, diagnostics."""
-        state, freed = expire(self.params, self.state, t_s)
-        state, ing = ingest(self.params, state, own, rx)
-        state, cmd, rule, dec = decide_step(self.params, state, t_s, own)
-        self.state = state
+        p = self.params
+        state, freed = expire(p, self._state, t_s)
+        state, ing = ingest(p, state, own, rx, inplace=self._owned)
+        state, cmd, rule, dec = decide_step(p, state, t_s, own)
+        self._state = state
+        # the compiled ingest worked on fresh copies (or in place on owned arrays)
+        self._owned = _compiled_glue(p) is not None
         diag = BatchDiagnostics(
             x=state.x, P=state.P, active=state.active, freed=freed, rule=rule, **ing, **dec
         )
@@ -599,8 +626,9 @@ class BatchBrain:
     def select(self, index: ArrayLike) -> None:
         """Keep only some rows of the first batch axis (e.g. drop finished runs)."""
         idx = np.asarray(index)
-        self.state = BrainState(*(None if a is None else a[idx] for a in self.state))
-        self.batch_shape = self.state.active.shape[:-1]
+        self._state = BrainState(*(None if a is None else a[idx] for a in self._state))
+        self._owned = True
+        self.batch_shape = self._state.active.shape[:-1]
 
 
 @dataclass(frozen=True, slots=True)

@@ -225,8 +225,8 @@ def ingest(params, state, own, rx, inplace: bool = False):
         "n_gated": n_gated.reshape(shape),
         "reset": reset.reshape(shape),
     }
-    if not accepted.any():
-        return state, info
+    if inplace and not accepted.any():
+        return state, info  # (without `inplace` the copies are returned: the caller owns them)
     new = state._replace(
         x=x.reshape(state.x.shape),
         P=P.reshape(state.P.shape),
