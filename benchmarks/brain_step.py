@@ -14,6 +14,8 @@ daemon steps on each reception: the neighbours take turns), on the core's defaul
 (`numpy_us`, `compiled_vs_numpy`). `calibration_loop_ms` is the CPU time of a fixed pure-Python
 loop (10^6 additions; ~40-50 ms on an idle core of this class): divide by it to compare runs
 on machines that are busy to different degrees; `load_average_1min` says how busy this one was.
+`likely_default_daemon_form`: the daemon form with the likely new default method (K =
+`--hypotheses`, the combined policy, the turning prediction with the own yaw rate).
 
 Usage: `.venv/bin/python benchmarks/brain_step.py [--policy paper|combined] [--hypotheses K]`
 """
@@ -115,14 +117,27 @@ def _daemon_inputs(n_nb: int, steps: int = 100, per_reception: bool = False):
     return out
 
 
-def _time_daemon_form(params: BrainParams, inputs) -> float:
-    """Best CPU seconds per `Brain.step` over a few passes of the inputs."""
+def _time_daemon_form(params: BrainParams, inputs, yaw_rate_radps: float | None = None) -> float:
+    """Best CPU seconds per `Brain.step` over a few passes of the inputs (with a yaw rate: the
+    step from the own state's arrays, `Brain._step`, as `Brain.step` will pass the rate)."""
     best = float("inf")
     for _ in range(3):
         brain = Brain(params, 0)
-        t0 = time.process_time()
-        for own, recs in inputs:
-            brain.step(own.t_s, own, recs)
+        if yaw_rate_radps is None:
+            t0 = time.process_time()
+            for own, recs in inputs:
+                brain.step(own.t_s, own, recs)
+        else:
+            own_a = [
+                OwnArrays(
+                    o.vx_body_mps, o.vy_body_mps, o.yaw_rad, o.height_m, o.north_m, o.east_m,
+                    yaw_rate_radps,
+                )
+                for o, _ in inputs
+            ]  # fmt: skip
+            t0 = time.process_time()
+            for (own, recs), o in zip(inputs, own_a, strict=True):
+                brain._step(own.t_s, o, recs)
         best = min(best, time.process_time() - t0)
     return best / len(inputs)
 
@@ -157,6 +172,30 @@ def _daemon_form(args, params: BrainParams) -> dict:
     return out
 
 
+def _likely_default(args) -> dict:
+    """The daemon form with the likely new default method: K = `--hypotheses`, the combined
+    policy, the turning prediction fed the own yaw rate (0.3 rad/s here)."""
+    params = BrainParams(
+        task=TaskParams(arena=Arena.square(4.0), policy="combined"),
+        hypotheses=args.hypotheses,
+        yaw_rate_model=True,
+        n_slots=max(8, args.neighbours),
+    )
+    out = {"policy": "combined", "hypotheses": args.hypotheses, "yaw_rate_model": True}
+    for mode, inputs in (
+        ("", _daemon_inputs(args.neighbours)),
+        ("_per_reception", _daemon_inputs(args.neighbours, 300, per_reception=True)),
+    ):
+        _time_daemon_form(params, inputs[:3], yaw_rate_radps=0.3)
+        fast = _time_daemon_form(params, inputs, yaw_rate_radps=0.3)
+        with compiled.use_numpy():
+            ref = _time_daemon_form(params, inputs, yaw_rate_radps=0.3)
+        out[f"step{mode}_us"] = round(fast * 1e6, 1)
+        out[f"step{mode}_numpy_us"] = round(ref * 1e6, 1)
+        out[f"step{mode}_compiled_vs_numpy"] = round(ref / fast, 1)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", choices=("paper", "combined"), default="paper")
@@ -167,6 +206,7 @@ def main() -> int:
     args = ap.parse_args()
     params = BrainParams(task=TaskParams(arena=Arena.square(4.0), policy=args.policy))
     daemon_form = _daemon_form(args, params)
+    likely_default = _likely_default(args)
     single = _time_single(params)
     batched = {r: _time_batched(params, r) for r in (1, 10, 100, 1000)}
     # the same single Brains with K position hypotheses per neighbour, against the paper's one
@@ -178,6 +218,7 @@ def main() -> int:
             {
                 "policy": args.policy,
                 "daemon_form": daemon_form,
+                "likely_default_daemon_form": likely_default,
                 "drones_per_run": N,
                 "single_us_per_drone": round(single * 1e6, 1),
                 "batched_us_per_drone": {str(r): round(b * 1e6, 1) for r, b in batched.items()},

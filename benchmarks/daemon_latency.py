@@ -24,6 +24,7 @@ setting (fused at the next control tick).
 Real parts: `swarmlink vehicle` (ArduPilot flavour, UDP) and `swarmlink fly` run as processes;
 this script hosts the zenoh router and plays the air node for the daemon's radio, publishing N
 neighbours' signed messages with RSSI to the daemon's rx key. Progress goes to stderr.
+With `--neighbours 0` nobody talks: the latencies are null and the CPU is the daemon's own.
 Usage: `.venv/bin/python benchmarks/daemon_latency.py [--neighbours 10] [--seconds 20] [--quick]`.
 """
 
@@ -112,6 +113,8 @@ class Neighbours:
         self._thread.join(5.0)
 
     def _run(self) -> None:
+        if self.n == 0:  # nobody talks: the daemon's own load alone
+            return
         period = 1.0 / (self.rate_hz * max(self.n, 1))  # staggered: one after the other
         seq = {j: protocol.sequence_start(time.time()) for j in range(self.n)}
         next_t = time.monotonic()
@@ -268,18 +271,22 @@ def run_once(args: argparse.Namespace, step_on_reception: bool) -> dict:
                 rx_s.append(rec.data["rx_time_s"])
             elif rec.topic == "/reject":
                 rejects += 1
-    lat_ms = latencies_ms(sent_s, rx_s)
-    if not lat_ms.size:
+    lat_ms = latencies_ms(sent_s, rx_s) if rx_s else np.empty(0)
+    if not lat_ms.size and args.neighbours:
         raise SystemExit("no setpoint followed a reception: nothing to measure")
     step_ms = 1000.0 * np.asarray(steps)
+
+    def pct(a: np.ndarray, q: float) -> float | None:  # None: nothing heard (0 neighbours)
+        return round(float(np.percentile(a, q)), 3) if a.size else None
+
     return {
-        "latency_p50_ms": round(float(np.percentile(lat_ms, 50)), 3),
-        "latency_p99_ms": round(float(np.percentile(lat_ms, 99)), 3),
+        "latency_p50_ms": pct(lat_ms, 50),
+        "latency_p99_ms": pct(lat_ms, 99),
         "cpu_percent_one_core": round(cpu_load, 2),
         "cpu_percent_baseline": round(cpu_base, 2),
         "cpu_ratio_vs_baseline": round(cpu_load / cpu_base, 2) if cpu_base > 0 else None,
-        "step_p50_ms": round(float(np.percentile(step_ms, 50)), 3),
-        "step_p99_ms": round(float(np.percentile(step_ms, 99)), 3),
+        "step_p50_ms": pct(step_ms, 50),
+        "step_p99_ms": pct(step_ms, 99),
         "receptions_per_s": round(len(rx_s) / (t_end - t_start), 1),
         "setpoints_per_s": round(len(steps) / (t_end - t_start), 1),
         "rejected": rejects,

@@ -53,7 +53,6 @@ from companion.autopilot.errors import (
 )
 from companion.config import CompanionConfig
 from companion.core.brain import BrainDiagnostics, NeighbourDiagnostics
-from companion.core.frames import body_to_ne
 from companion.core.sanity import own_state_problem
 from companion.core.types import NeighbourMessage, Reception, VelocityCommand
 from companion.errors import CompanionError, DaemonError, DaemonStartError, VehicleNotFoundError
@@ -577,7 +576,9 @@ class Daemon:
         if self._held_yaw_rad is None:
             self._held_yaw_rad = state.own.yaw_rad
         vx, vy, clamped = _clamp(command, self.cfg.safety.max_speed_mps)
-        vn, ve = (float(v) for v in body_to_ne((vx, vy), state.own.yaw_rad))
+        # `frames.body_to_ne` of one vector, in floats (a dozen numpy calls cost ~10 us)
+        c, s = math.cos(state.own.yaw_rad), math.sin(state.own.yaw_rad)
+        vn, ve = c * vx - s * vy, s * vx + c * vy
         try:
             await ap.send_velocity_ne(vn, ve, self._held_yaw_rad)
         except LinkLostError:
