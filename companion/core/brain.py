@@ -35,10 +35,11 @@ north/east position (for the wall rule). Estimates are in the own body frame at 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import operator
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
@@ -327,19 +328,24 @@ def _initial_rows(
 
 
 def ingest(
-    params: BrainParams, state: BrainState, own: OwnArrays, rx: ReceptionArrays
+    params: BrainParams,
+    state: BrainState,
+    own: OwnArrays,
+    rx: ReceptionArrays,
+    inplace: bool = False,
 ) -> tuple[BrainState, dict[str, NDArray]]:
     """EKF predict/update for the slots with an acceptable reception (see the module docstring).
 
     Only the accepted filters are worked: they are gathered into a flat batch, predicted and
     updated there, and scattered back; a filter is initialised only when its slot is new (or
-    the health check resets it). With the compiled kernels in use the same is done in one call.
+    the health check resets it). With the compiled kernels in use the same is done in one call;
+    `inplace` lets it update the arrays of `state` where they stand (the caller owns them).
     """
     if compiled.enabled():
         from companion.core.compiled import brain_glue
 
         if brain_glue.supported(params):
-            return brain_glue.ingest(params, state, own, rx)
+            return brain_glue.ingest(params, state, own, rx, inplace=inplace)
     models = params.models
     shape = state.active.shape
     received = np.broadcast_to(np.asarray(rx.received, dtype=bool), shape)
@@ -526,9 +532,10 @@ def decide_step(
 ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
     """Cones from the (extrapolated) estimates, the room task, the speed clamp.
 
-    The paper policy runs on the compiled kernels when they are in use (the same numbers).
+    The paper and combined policies run on the compiled kernels when they are in use (the
+    same numbers).
     """
-    if compiled.enabled() and params.task.policy == "paper":
+    if compiled.enabled() and params.task.policy in ("paper", "combined"):
         from companion.core.compiled import brain_glue
 
         return brain_glue.decide_step(params, state, t_s, own)
@@ -573,7 +580,14 @@ def decide_step(
 
 
 class BatchBrain:
-    """Many Brains stepped together; slot indices are the caller's (see the module docstring)."""
+    """Many Brains stepped together; slot indices are the caller's (see the module docstring).
+
+    On the compiled path a step updates the filters of its state in place (no copy of every
+    filter per step) while the BatchBrain owns them: from its own start or `select` until
+    someone reads or sets `state`, after which the next step works on copies and owns those.
+    The diagnostics' `x`, `P`, `active` and `rel_vel_body_mps` are views of the state: valid
+    until the next step (copy them to keep them).
+    """
 
     def __init__(self, params: BrainParams, batch_shape: tuple[int, ...], n_slots: int) -> None:
         if not n_slots >= 1:
@@ -581,14 +595,29 @@ class BatchBrain:
         self.params = params
         self.batch_shape = tuple(batch_shape)
         self.n_slots = int(n_slots)
-        self.state = initial_state(self.batch_shape, self.n_slots, params.hypotheses)
+        self._state = initial_state(self.batch_shape, self.n_slots, params.hypotheses)
+        self._owned = True  #: no one else holds the state's arrays: a step may update them
+
+    @property
+    def state(self) -> BrainState:
+        """The whole memory (the caller may keep it: the next step then works on copies)."""
+        self._owned = False
+        return self._state
+
+    @state.setter
+    def state(self, state: BrainState) -> None:
+        self._state = state
+        self._owned = False
 
     def step(self, t_s: float, own: OwnArrays, rx: ReceptionArrays) -> BatchOutput:
         """Expire, ingest this step's receptions, decide; returns command, rule, diagnostics."""
-        state, freed = expire(self.params, self.state, t_s)
-        state, ing = ingest(self.params, state, own, rx)
-        state, cmd, rule, dec = decide_step(self.params, state, t_s, own)
-        self.state = state
+        p = self.params
+        state, freed = expire(p, self._state, t_s)
+        state, ing = ingest(p, state, own, rx, inplace=self._owned)
+        state, cmd, rule, dec = decide_step(p, state, t_s, own)
+        self._state = state
+        # the compiled ingest worked on fresh copies (or in place on owned arrays)
+        self._owned = _compiled_glue(p) is not None
         diag = BatchDiagnostics(
             x=state.x, P=state.P, active=state.active, freed=freed, rule=rule, **ing, **dec
         )
@@ -597,8 +626,9 @@ class BatchBrain:
     def select(self, index: ArrayLike) -> None:
         """Keep only some rows of the first batch axis (e.g. drop finished runs)."""
         idx = np.asarray(index)
-        self.state = BrainState(*(None if a is None else a[idx] for a in self.state))
-        self.batch_shape = self.state.active.shape[:-1]
+        self._state = BrainState(*(None if a is None else a[idx] for a in self._state))
+        self._owned = True
+        self.batch_shape = self._state.active.shape[:-1]
 
 
 @dataclass(frozen=True, slots=True)
@@ -649,6 +679,7 @@ class Brain:
         self.own_id = int(own_id)
         self.state = initial_state((), params.n_slots, params.hypotheses)
         self._slot_of: dict[int, int] = {}
+        self._single = None  #: the compiled step's arrays (`brain_glue.SingleStep`), made once
 
     @property
     def neighbour_ids(self) -> tuple[int, ...]:
@@ -663,18 +694,27 @@ class Brain:
         A non-finite own state raises ValueError (nothing is stepped); a reception with a
         non-finite field is ignored and counted in `n_ignored`.
         """
-        p = self.params
         bad = [f for f in _OWN_FIELDS if not math.isfinite(getattr(own, f))]
         if bad or not math.isfinite(t_s):
             raise ValueError(
                 f"Brain {self.own_id}: own state at t = {t_s} has non-finite "
                 f"{', '.join(bad) or 't_s'}; not stepping (fix the autopilot state source)"
             )
-        rate = own.yaw_rate_radps if p.yaw_rate_model else None
+        rate = own.yaw_rate_radps if self.params.yaw_rate_model else None
         own_a = OwnArrays(
             own.vx_body_mps, own.vy_body_mps, own.yaw_rad, own.height_m, own.north_m, own.east_m,
             rate,
         )  # fmt: skip
+        return self._step(t_s, own_a, receptions)
+
+    def _step(
+        self, t_s: float, own_a: OwnArrays, receptions: Sequence[Reception]
+    ) -> tuple[VelocityCommand, BrainDiagnostics]:
+        """`step` from the own state as the kernels take it (checked finite by the caller)."""
+        p = self.params
+        fused = _fused_glue(p)
+        if fused is not None:
+            return self._step_fused(fused, t_s, own_a, receptions)
         state, freed_mask = expire(p, self.state, t_s)
         by_slot = {s: i for i, s in self._slot_of.items()}
         freed_ids = tuple(by_slot[s] for s in np.flatnonzero(freed_mask))
@@ -757,8 +797,113 @@ class Brain:
         )
         return VelocityCommand(float(cmd[0]), float(cmd[1]), rule_e), diag
 
+    def _step_fused(
+        self, glue, t_s: float, own_a: OwnArrays, receptions: Sequence[Reception]
+    ) -> tuple[VelocityCommand, BrainDiagnostics]:
+        """`_step` in one kernel call (`brain_glue.SingleStep`): the same bookkeeping of sender
+        ids and slots as the numpy path, the receptions in time order (the rounds' order for
+        each slot), the state updated in place, the diagnostics from one list per output."""
+        p = self.params
+        n_slots = p.n_slots
+        single = self._single
+        if single is None or single.n_slots != n_slots:
+            single = self._single = glue.SingleStep(n_slots)
+        state = self.state = glue.owned_state(self.state, n_slots, p.hypotheses)
+        slot_of = self._slot_of
+        # expire as the kernel will (the same comparison), to free the ids before assigning
+        timeout = p.silence_timeout_s
+        freed_ids: tuple[int, ...] = ()
+        if slot_of:
+            last = state.last_rx_s.tolist()
+            active = state.active.tolist()
+            freed_slots = [s for s in range(n_slots) if active[s] and t_s - last[s] > timeout]
+            if freed_slots:
+                by_slot = {s: i for i, s in slot_of.items()}
+                freed_ids = tuple(by_slot[s] for s in freed_slots if s in by_slot)
+                for sid in freed_ids:
+                    del slot_of[sid]
+        rec: list[float] = []  # 9 numbers per reception (seq < 2**32: exact in a float)
+        n_ignored = n_no_slot = 0
+        nan = math.nan
+        for r in sorted(receptions, key=_rx_time) if len(receptions) > 1 else receptions:
+            m = r.message
+            sid = m.sender_id
+            if sid == self.own_id or not _finite_reception(r):
+                n_ignored += 1
+                continue
+            slot = slot_of.get(sid)
+            if slot is None:
+                used = set(slot_of.values())
+                slot = next((s for s in range(n_slots) if s not in used), None)
+                if slot is None:
+                    n_no_slot += 1
+                    continue
+                slot_of[sid] = slot
+            rssi, rng = r.rssi_dbm, r.range_m
+            rec += (
+                slot, m.seq, m.vx_body_mps, m.vy_body_mps, m.yaw_rad, m.height_m, r.rx_time_s,
+                nan if rssi is None else rssi, nan if rng is None else rng,
+            )  # fmt: skip
+        rec_a = np.array(rec, dtype=float).reshape(-1, 9) if rec else _NO_REC
+        slots, out_f, out_i, created_mask = single.run(p, state, t_s, own_a, rec_a)
+        by_slot = {s: i for i, s in slot_of.items()}
+        created = tuple(by_slot[s] for s in range(n_slots) if created_mask[s])
+        active = state.active.tolist()
+        for sid in [i for i, s in slot_of.items() if not active[s]]:
+            del slot_of[sid]  # a sender whose first message was dropped holds no slot
+        x_all, P_all = state.x.copy(), state.P.copy()  # the diagnostics' own copy
+        neighbours = tuple([
+            _neighbour(
+                sid, s, x_all[s], P_all[s], (row[0], row[1]), (row[5], row[6]), row[2], row[3],
+                row[4], row[7],
+            )
+            for sid, s in sorted(slot_of.items(), key=_by_slot)
+            for row in (slots[s],)
+        ])  # fmt: skip
+        rule_e = _RULES[out_i[0]]
+        diag = _brain_diagnostics(
+            float(t_s), rule_e, out_i[1], out_f[2], bool(out_i[2]), neighbours, created,
+            freed_ids, out_i[3], n_ignored + out_i[4], n_no_slot, out_i[5], out_i[6],
+        )  # fmt: skip
+        return VelocityCommand(out_f[0], out_f[1], rule_e), diag
+
 
 _by_slot = operator.itemgetter(1)  #: sort (sender id, slot) pairs by slot
+_NO_REC = np.empty((0, 9))
+_RULES = tuple(Rule(i) for i in range(len(Rule)))
+
+
+def _slot_constructor(cls: type) -> Callable[..., object]:
+    """A positional constructor of a frozen slots dataclass that sets its slots directly.
+
+    The dataclass's own `__init__` sets every field through `object.__setattr__` (it must
+    get past the frozen `__setattr__`); setting the slot descriptors is the same object at
+    about a third of the cost, which counts for the diagnostics built at every step (one per
+    neighbour). Every field is given (no defaults, no `__post_init__`: these have none)."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    env: dict[str, object] = {"new": object.__new__, "cls": cls}
+    env.update({f"set_{n}": cls.__dict__[n].__set__ for n in names})
+    body = "".join(f"    set_{n}(obj, {n})\n" for n in names)  # unrolled, as dataclasses does
+    exec(f"def make({', '.join(names)}):\n    obj = new(cls)\n{body}    return obj\n", env)
+    return env["make"]  # type: ignore[return-value]
+
+
+_neighbour = _slot_constructor(NeighbourDiagnostics)
+_brain_diagnostics = _slot_constructor(BrainDiagnostics)
+
+
+def _rx_time(r: Reception) -> float:
+    return r.rx_time_s
+
+
+def _fused_glue(params: BrainParams):
+    """The compiled glue module when its fused single-Brain step serves these params, else
+    None (numpy, or a model or policy the kernels do not implement)."""
+    if not compiled.enabled():
+        return None
+    from companion.core.compiled import brain_glue
+
+    return brain_glue if brain_glue.fused_supported(params) else None
 
 
 def _compiled_glue(params: BrainParams):
