@@ -39,6 +39,36 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         for k in (1, 8)
         for dyn in ("paper", "ardupilot")
     },
+    "policy": {
+        f"{radio} {name}": {"channel": UWB if radio == "uwb" else {}, "brain": brain}
+        for radio in ("rssi", "uwb")
+        for name, brain in {
+            "K8+combined": {"hypotheses": 8, "task": {"policy": "combined"}},
+            "+unc1": {
+                "hypotheses": 8,
+                "task": {"policy": "combined"},
+                "cones": {"uncertainty_sigmas": 1.0},
+            },
+            "+unc2": {
+                "hypotheses": 8,
+                "task": {"policy": "combined"},
+                "cones": {"uncertainty_sigmas": 2.0},
+            },
+            "+weave4": {
+                "hypotheses": 8,
+                "task": {"policy": "combined", "start_weave_s": 4.0, "start_weave_radps": 0.4},
+            },
+            "+weave8": {
+                "hypotheses": 8,
+                "task": {"policy": "combined", "start_weave_s": 8.0, "start_weave_radps": 0.3},
+            },
+            "+yaw_rate": {
+                "hypotheses": 8,
+                "task": {"policy": "combined"},
+                "yaw_rate_model": True,
+            },
+        }.items()
+    },
 }
 
 

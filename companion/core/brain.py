@@ -46,13 +46,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.core import compiled, ekf
-from companion.core.cones import ConeParams, Cones, expansion_angle_rad
+from companion.core.cones import ConeParams, Cones, expansion_angle_rad, uncertainty_margin_m
 from companion.core.frames import ne_to_body
 from companion.core.models import Models, TurningProcessModel
 from companion.core.orca import OrcaParams
 from companion.core.orca_task import decide_orca
 from companion.core.state import N_STATE, VX_I, VX_JRI, Z_I, Z_J, X, Y
-from companion.core.task import TaskParams, decide, towards_centre_ne
+from companion.core.task import (
+    TaskParams,
+    decide,
+    towards_centre_ne,
+    weave_direction_ne,
+    weave_on,
+)
 from companion.core.types import OwnState, Reception, Rule, VelocityCommand
 
 SEQ_MODULUS = 2**32
@@ -167,6 +173,9 @@ class BrainState(NamedTuple):
     hx: NDArray[np.float64] | None = None
     hP: NDArray[np.float64] | None = None
     hll: NDArray[np.float64] | None = None
+    #: with the start manoeuvre (`TaskParams.start_weave_s`): each drone's first and previous
+    #: decision times (..., 2); None otherwise
+    clock_s: NDArray[np.float64] | None = None
 
 
 class BatchDiagnostics(NamedTuple):
@@ -526,9 +535,20 @@ def decide_step(
 ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
     """Cones from the (extrapolated) estimates, the room task, the speed clamp.
 
-    The paper policy runs on the compiled kernels when they are in use (the same numbers).
+    The paper policy runs on the compiled kernels when they are in use (the same numbers);
+    the switches beyond the paper (uncertainty-aware cones, the start manoeuvre) run on numpy.
+    With `cones.uncertainty_sigmas` > 0 each neighbour's cone is widened by its own margin
+    (`cones.uncertainty_margin_m`, from the filter's x-y covariance), computed here as a
+    per-neighbour array before the cones are built.
     """
-    if compiled.enabled() and params.task.policy == "paper":
+    cp = params.cones
+    weave = weave_on(params.task)
+    if (
+        compiled.enabled()
+        and params.task.policy == "paper"
+        and cp.uncertainty_sigmas == 0
+        and not weave
+    ):
         from companion.core.compiled import brain_glue
 
         return brain_glue.decide_step(params, state, t_s, own)
@@ -540,13 +560,19 @@ def decide_step(
     rel_pos = x[..., X : Y + 1] + (rel_vel - x[..., VX_I : VX_I + 2]) * age[..., None]
     dz = x[..., Z_J] - x[..., Z_I]
     rng = np.sqrt(rel_pos[..., 0] ** 2 + rel_pos[..., 1] ** 2 + dz**2)
-    cp = params.cones
     eps = params.epsilon_alpha_m
-    alpha = expansion_angle_rad(rng, cp.radius_m, eps, cp.kappa_alpha)
+    margin = None
+    if cp.uncertainty_sigmas > 0:
+        cov = state.P[..., X : Y + 1, X : Y + 1]
+        margin = uncertainty_margin_m(rel_pos, cov, cp.uncertainty_sigmas, cp.uncertainty_cap_m)
+    alpha = expansion_angle_rad(rng, cp.radius_m, eps, cp.kappa_alpha, margin)
     # the cones of `build_cones` (eq. 8-12), from arrays that already have the batch shape
     cones = Cones(rel_vel, np.arctan2(rel_pos[..., 1], rel_pos[..., 0]), 0.5 * alpha, state.active)
     pos_ne = np.stack([north, east], axis=-1)
     prev_dir = _command_direction_ne(params, state, pos_ne)
+    if weave:
+        prev_dir, clock = weave_direction_ne(params.task, prev_dir, t_s, state.clock_s)
+        state = state._replace(clock_s=clock)
     own_vel = np.stack([vx, vy], -1)
     if params.task.policy == "orca":  # reciprocal velocity obstacles instead of the cones
         out = decide_orca(

@@ -6,6 +6,11 @@ along the estimated bearing to j (eq. 9) and a full expansion angle alpha from e
 v is inside when the angle between (v - apex) and the axis is at most alpha / 2 (the apex itself
 counts as inside). The union over neighbours (eq. 11) is "inside any active cone".
 
+Beyond the paper (off by default): `ConeParams.uncertainty_sigmas` widens each neighbour's cone
+by a margin added to the combined radius in eq. 12, n sigma of the estimate's spread across the
+line of sight (`uncertainty_margin_m`), capped: a neighbour the filter is unsure of gets a wider
+cone.
+
 The escape search (sec. 4.1) starts from the desired direction and turns clockwise seen from
 above (heading increases: `frames.rotate` by +angle) in fixed steps, over a whole turn, at the
 first speed level; if every candidate is inside the union it repeats at the next (higher) speed
@@ -52,6 +57,11 @@ class ConeParams:
     step_deg: float = 15.0  #: clockwise search step
     escape_speeds_mps: tuple[float, ...] = (1.0, 1.5, 2.0)  #: higher speed levels, in order
     max_escape_speed_mps: float = 2.0  #: no escape candidate is faster than this
+    #: beyond the paper (0 = the paper's cones): a neighbour's cone widens by this many standard
+    #: deviations of its estimated position across the line of sight (`uncertainty_margin_m`)
+    uncertainty_sigmas: float = 0.0
+    #: the widening never exceeds this (one diverged filter must not fill the velocity space)
+    uncertainty_cap_m: float = 1.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -76,6 +86,10 @@ class ConeParams:
             problems.append(f"escape_speeds_mps must be positive, got {self.escape_speeds_mps}")
         if not self.max_escape_speed_mps > 0:
             problems.append(f"max_escape_speed_mps must be > 0, got {self.max_escape_speed_mps}")
+        if not (math.isfinite(self.uncertainty_sigmas) and self.uncertainty_sigmas >= 0):
+            problems.append(f"uncertainty_sigmas must be >= 0, got {self.uncertainty_sigmas}")
+        if not (math.isfinite(self.uncertainty_cap_m) and self.uncertainty_cap_m >= 0):
+            problems.append(f"uncertainty_cap_m must be >= 0, got {self.uncertainty_cap_m}")
         if problems:
             raise ValueError("bad cone parameters: " + "; ".join(problems))
 
@@ -95,12 +109,49 @@ class ConeParams:
 
 
 def expansion_angle_rad(
-    range_m: ArrayLike, radius_m: float, epsilon_alpha_m: float, kappa_alpha: float = 1.0
+    range_m: ArrayLike,
+    radius_m: float,
+    epsilon_alpha_m: float,
+    kappa_alpha: float = 1.0,
+    margin_m: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
-    """Eq. 12: alpha = 2 atan((2r + rho + eps) / (kappa rho)), kept inside [0, pi)."""
+    """Eq. 12: alpha = 2 atan((2r + rho + eps + margin) / (kappa rho)), kept inside [0, pi).
+
+    `margin_m` (per neighbour, broadcast with `range_m`; None = the paper's eq. 12 exactly) is
+    the uncertainty widening of `uncertainty_margin_m`, added to the combined radius.
+    """
     rho = np.maximum(np.asarray(range_m, dtype=float), MIN_RANGE_M)
-    num = np.maximum(2.0 * radius_m + rho + epsilon_alpha_m, 0.0)
-    return 2.0 * np.arctan(num / (kappa_alpha * rho))
+    num = 2.0 * radius_m + rho + epsilon_alpha_m
+    if margin_m is not None:
+        num = num + np.asarray(margin_m, dtype=float)
+    return 2.0 * np.arctan(np.maximum(num, 0.0) / (kappa_alpha * rho))
+
+
+def uncertainty_margin_m(
+    rel_pos_m: ArrayLike, cov_pos_m2: ArrayLike, n_sigmas: float, cap_m: float
+) -> NDArray[np.float64]:
+    """Per-neighbour cone widening: `n_sigmas` x the SD of the estimate across the line of sight.
+
+    `rel_pos_m` `(..., 2)` is the estimated relative position, `cov_pos_m2` `(..., 2, 2)` its
+    covariance (the EKF's x-y block). The SD across the line of sight is sqrt(u' P u) with u the
+    unit vector perpendicular to the estimated bearing: it is how far sideways the neighbour
+    may really be, which is what a wider cone has to cover (the error along the line of sight
+    only changes the range, which eq. 12 already treats). At a zero range, where the bearing is
+    undefined, the largest SD in any direction is used. Capped at `cap_m`: a diverged filter
+    widens its cone by at most that much. Closed form, no Jacobian: `(...)` out.
+    """
+    pos = np.asarray(rel_pos_m, dtype=float)
+    P = np.asarray(cov_pos_m2, dtype=float)
+    a, b, c = P[..., 0, 0], 0.5 * (P[..., 0, 1] + P[..., 1, 0]), P[..., 1, 1]
+    rho = np.hypot(pos[..., 0], pos[..., 1])
+    ok = rho > MIN_RANGE_M
+    safe = np.where(ok, rho, 1.0)
+    ux, uy = pos[..., 0] / safe, pos[..., 1] / safe  # along the line of sight; across: (-uy, ux)
+    across = a * uy * uy - 2.0 * b * ux * uy + c * ux * ux
+    largest = 0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b)
+    var = np.where(ok, across, largest)
+    sd = np.sqrt(np.maximum(var, 0.0))
+    return np.minimum(n_sigmas * sd, cap_m)
 
 
 def asymptote_angle_rad(kappa_alpha: ArrayLike) -> NDArray[np.float64]:
@@ -135,17 +186,19 @@ def build_cones(
     radius_m: float,
     epsilon_alpha_m: float,
     kappa_alpha: float = 1.0,
+    margin_m: ArrayLike | None = None,
 ) -> Cones:
     """Eq. 8-10 for every neighbour slot: cone at the estimated bearing, moved by its velocity.
 
     `rel_pos_m` `(..., n, 2)` is the neighbour's estimated position in the own body frame (only
     its bearing is used), `rel_vel_mps` its estimated velocity rotated into the own body frame,
-    `range_m` `(..., n)` the estimated range (eq. 1, the filter's), `active` `(..., n)` the mask.
+    `range_m` `(..., n)` the estimated range (eq. 1, the filter's), `active` `(..., n)` the mask,
+    `margin_m` `(..., n)` an optional per-neighbour widening (`uncertainty_margin_m`).
     """
     pos = np.asarray(rel_pos_m, dtype=float)
     vel = np.asarray(rel_vel_mps, dtype=float)
     act = np.asarray(active, dtype=bool)
-    alpha = expansion_angle_rad(range_m, radius_m, epsilon_alpha_m, kappa_alpha)
+    alpha = expansion_angle_rad(range_m, radius_m, epsilon_alpha_m, kappa_alpha, margin_m)
     axis = np.arctan2(pos[..., 1], pos[..., 0])
     shape = np.broadcast_shapes(axis.shape, alpha.shape, act.shape, vel.shape[:-1])
     return Cones(

@@ -18,6 +18,11 @@ Policies (`TaskParams.policy`):
   which the Brain calls instead of `decide`): the nominal command of "paper" without cones is
   ORCA's preferred velocity; borders within `d_safe_m` are hard constraints.
 
+A start manoeuvre (beyond the paper, off by default, any policy): `start_weave_s` /
+`start_weave_radps` turn the remembered command direction for the first seconds of flight
+(`weave_direction_ne`, applied by the Brain before `decide`), so the relative tracks bend and
+range-only estimates resolve their mirror ambiguity while the drones are still far apart.
+
 Frames: the arena, positions, the stored command direction and wall normals are local
 north-east; cones, own velocity and the returned command are body frame (x fwd, y right).
 The command direction is remembered in the local frame, so "keep the previous command" means
@@ -164,12 +169,22 @@ class TaskParams:
     #: False: neighbours are still estimated but their cones never steer (the no-avoidance
     #: baseline of sec. 6.1: only the wall rule acts)
     avoidance: bool = True
+    #: beyond the paper (0 = off, the paper): for the first `start_weave_s` seconds after the
+    #: first decision the remembered command direction turns at `start_weave_radps` (positive:
+    #: clockwise seen from above), so the relative tracks bend early and range-only estimates
+    #: lose their mirror ambiguity before the drones are close (`weave_direction_ne`)
+    start_weave_s: float = 0.0
+    start_weave_radps: float = 0.4
 
     def __post_init__(self) -> None:
         if not self.d_safe_m >= 0:
             raise ValueError(f"d_safe_m must be >= 0, got {self.d_safe_m}")
         if not self.v_nominal_mps > 0:
             raise ValueError(f"v_nominal_mps must be > 0, got {self.v_nominal_mps}")
+        if not (math.isfinite(self.start_weave_s) and self.start_weave_s >= 0):
+            raise ValueError(f"start_weave_s must be >= 0, got {self.start_weave_s}")
+        if not math.isfinite(self.start_weave_radps):
+            raise ValueError(f"start_weave_radps must be finite, got {self.start_weave_radps}")
         if self.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
 
@@ -194,6 +209,39 @@ def towards_centre_ne(arena: Arena, pos_ne_m: ArrayLike) -> NDArray[np.float64]:
     """Unit vectors from each position to the arena centre (north when already there)."""
     d = arena.centre_ne_m - np.asarray(pos_ne_m, dtype=float)
     return _unit(d, np.array([1.0, 0.0]))
+
+
+def weave_on(task: TaskParams) -> bool:
+    """Does the start manoeuvre change anything for these settings?"""
+    return task.start_weave_s > 0 and task.start_weave_radps != 0
+
+
+def weave_direction_ne(
+    task: TaskParams,
+    direction_ne: ArrayLike,
+    t_s: float,
+    clock_s: ArrayLike | None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The start manoeuvre: the remembered direction turned by rate x time since the last step.
+
+    `direction_ne` `(..., 2)` is the direction the task would keep; `clock_s` `(..., 2)` holds
+    each drone's first and previous decision times (NaN or None: none yet; this step becomes
+    the first). While t_s - first < `start_weave_s` the direction turns by `start_weave_radps`
+    x (t_s - previous); afterwards, and on the first step, it is returned unchanged. Returns
+    the direction and the new clock (first, t_s). The rules of the task still act on top: the
+    wall rule or a cone replaces the turned direction as they would the straight one.
+    """
+    d = np.asarray(direction_ne, dtype=float)
+    shape = d.shape[:-1]
+    clock = np.full((*shape, 2), np.nan) if clock_s is None else np.asarray(clock_s, dtype=float)
+    clock = np.broadcast_to(clock, (*shape, 2))
+    first = np.where(np.isnan(clock[..., 0]), t_s, clock[..., 0])
+    prev = clock[..., 1]
+    dt = np.where(np.isnan(prev), 0.0, np.maximum(t_s - prev, 0.0))
+    on = (t_s - first) < task.start_weave_s
+    angle = np.where(on, task.start_weave_radps * dt, 0.0)
+    turned = _turn(np.cos(angle).reshape(-1), np.sin(angle).reshape(-1), d.reshape(-1, 2))
+    return turned.reshape(d.shape), np.stack([first, np.full(shape, float(t_s))], axis=-1)
 
 
 def _turn(c: NDArray[np.float64], s: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray:
