@@ -530,6 +530,39 @@ def _filter_hypotheses(
     )
 
 
+def _with_plausible_cones(
+    params: BrainParams, state: BrainState, age: NDArray[np.float64], cones: Cones
+) -> Cones:
+    """The slots' cones followed by one per hypothesis `(..., S + S K)`; a hypothesis' cone is
+    active when its fading log-likelihood is within `cones.plausible_nats` of its slot's best.
+
+    Each is built like the chosen estimate's (extrapolated by the slot's age, eq. 8-12, with
+    the uncertainty margin when that is on), from the hypothesis' own filter.
+    """
+    cp = params.cones
+    hx, hll = state.hx, state.hll  # (..., S, K, 10), (..., S, K)
+    vel = hx[..., VX_JRI : VX_JRI + 2]
+    pos = hx[..., X : Y + 1] + (vel - hx[..., VX_I : VX_I + 2]) * age[..., None, None]
+    dz = hx[..., Z_J] - hx[..., Z_I]
+    rng = np.sqrt(pos[..., 0] ** 2 + pos[..., 1] ** 2 + dz**2)
+    margin = None
+    if cp.uncertainty_sigmas > 0:
+        cov = state.hP[..., X : Y + 1, X : Y + 1]
+        margin = uncertainty_margin_m(pos, cov, cp.uncertainty_sigmas, cp.uncertainty_cap_m)
+    alpha = expansion_angle_rad(rng, cp.radius_m, params.epsilon_alpha_m, cp.kappa_alpha, margin)
+    plausible = hll >= hll.max(axis=-1, keepdims=True) - cp.plausible_nats
+    active = state.active[..., None] & plausible
+    lead = active.shape[:-2]
+    n = active.shape[-2] * active.shape[-1]
+    axis = np.arctan2(pos[..., 1], pos[..., 0]).reshape(*lead, n)
+    return Cones(
+        np.concatenate([cones.apex_mps, vel.reshape(*lead, n, 2)], axis=-2),
+        np.concatenate([cones.axis_rad, axis], axis=-1),
+        np.concatenate([cones.half_angle_rad, 0.5 * alpha.reshape(*lead, n)], axis=-1),
+        np.concatenate([np.asarray(cones.active, dtype=bool), active.reshape(*lead, n)], axis=-1),
+    )
+
+
 def decide_step(
     params: BrainParams, state: BrainState, t_s: float, own: OwnArrays
 ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
@@ -547,6 +580,7 @@ def decide_step(
         compiled.enabled()
         and params.task.policy == "paper"
         and cp.uncertainty_sigmas == 0
+        and cp.plausible_nats == 0
         and not weave
     ):
         from companion.core.compiled import brain_glue
@@ -568,6 +602,8 @@ def decide_step(
     alpha = expansion_angle_rad(rng, cp.radius_m, eps, cp.kappa_alpha, margin)
     # the cones of `build_cones` (eq. 8-12), from arrays that already have the batch shape
     cones = Cones(rel_vel, np.arctan2(rel_pos[..., 1], rel_pos[..., 0]), 0.5 * alpha, state.active)
+    if cp.plausible_nats > 0 and state.hx is not None:
+        cones = _with_plausible_cones(params, state, age, cones)
     pos_ne = np.stack([north, east], axis=-1)
     prev_dir = _command_direction_ne(params, state, pos_ne)
     if weave:

@@ -9,7 +9,9 @@ counts as inside). The union over neighbours (eq. 11) is "inside any active cone
 Beyond the paper (off by default): `ConeParams.uncertainty_sigmas` widens each neighbour's cone
 by a margin added to the combined radius in eq. 12, n sigma of the estimate's spread across the
 line of sight (`uncertainty_margin_m`), capped: a neighbour the filter is unsure of gets a wider
-cone.
+cone. `ConeParams.plausible_nats` (with several hypotheses per neighbour) adds a cone around
+every hypothesis still nearly as likely as the best one (the Brain builds those, see
+`brain.decide_step`).
 
 The escape search (sec. 4.1) starts from the desired direction and turns clockwise seen from
 above (heading increases: `frames.rotate` by +angle) in fixed steps, over a whole turn, at the
@@ -62,6 +64,10 @@ class ConeParams:
     uncertainty_sigmas: float = 0.0
     #: the widening never exceeds this (one diverged filter must not fill the velocity space)
     uncertainty_cap_m: float = 1.0
+    #: beyond the paper, with several hypotheses per neighbour (0 = only the chosen estimate's
+    #: cone): also a cone around every hypothesis whose fading log-likelihood is within this many
+    #: nats of the best one's (a still-plausible mirror image is avoided too)
+    plausible_nats: float = 0.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -90,6 +96,8 @@ class ConeParams:
             problems.append(f"uncertainty_sigmas must be >= 0, got {self.uncertainty_sigmas}")
         if not (math.isfinite(self.uncertainty_cap_m) and self.uncertainty_cap_m >= 0):
             problems.append(f"uncertainty_cap_m must be >= 0, got {self.uncertainty_cap_m}")
+        if not (math.isfinite(self.plausible_nats) and self.plausible_nats >= 0):
+            problems.append(f"plausible_nats must be >= 0, got {self.plausible_nats}")
         if problems:
             raise ValueError("bad cone parameters: " + "; ".join(problems))
 

@@ -111,3 +111,44 @@ def _nothing():
     import contextlib
 
     return contextlib.nullcontext()
+
+
+def _two_hypotheses_state(hll):
+    """One neighbour, K = 2: the chosen estimate off to the right (clear of the own velocity),
+    the other hypothesis dead ahead, with fading log-likelihoods `hll`."""
+    state = initial_state((), 1, hypotheses=2)
+    hx = state.hx.copy()
+    hx[0, :, VX_I] = 0.5
+    hx[0, :, Z_I] = hx[0, :, Z_J] = 1.0
+    hx[0, 0, X], hx[0, 0, Y] = 1.0, 1.6
+    hx[0, 1, X], hx[0, 1, Y] = 1.5, 0.3
+    hP = np.zeros_like(state.hP)
+    return state._replace(
+        x=hx[:, 0].copy(),
+        P=hP[:, 0].copy(),
+        hx=hx,
+        hP=hP,
+        hll=np.array([hll], dtype=float),
+        active=np.array([True]),
+        last_rx_s=np.array([0.0]),
+    )
+
+
+@pytest.mark.parametrize(
+    ("nats", "hll", "steers"),
+    [(0.0, [0.0, -0.5], False), (1.0, [0.0, -0.5], True), (0.2, [0.0, -0.5], False)],
+)
+def test_cones_around_every_still_plausible_hypothesis(nats, hll, steers):
+    params = BrainParams(
+        task=TaskParams(arena=Arena.square(4.0)),
+        cones=ConeParams(radius_m=0.25, plausible_nats=nats),
+        hypotheses=2,
+    )
+    own = OwnArrays(0.5, 0.0, 0.0, 1.0, 2.0, 2.0)
+    state = _two_hypotheses_state(hll)._replace(direction_ne=np.array([1.0, 0.0]))
+    _, cmd, rule, info = decide_step(params, state, 0.0, own)
+    assert bool(info["velocity_in_cones"]) is steers
+    if steers:  # the escape turned the command away from straight ahead
+        assert rule != 0 and abs(math.atan2(cmd[1], cmd[0])) > 0.2
+    else:
+        assert rule == 0 and cmd.tolist() == pytest.approx([0.5, 0.0])
