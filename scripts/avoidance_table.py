@@ -8,6 +8,8 @@ mean flight time and the mean bearing RMSE of the estimates.
 
 Usage (the issue's set-up: config 11, 3 MAVs, 120 s, seeds 101-140, start yaws 0, 1, 2 rad):
   .venv/bin/python scripts/avoidance_table.py --preset dynamics
+  .venv/bin/python scripts/avoidance_table.py --preset policy     # issue 14's pieces, 120 s
+  .venv/bin/python scripts/avoidance_table.py --preset turning    # the chosen one, turning
   .venv/bin/python scripts/avoidance_table.py --variants '{"a": {"channel": {"measure": "uwb"}}}'
 """
 
@@ -27,7 +29,26 @@ from sitl_harness.batch.simulator import Cell, SimParams, simulate
 from sitl_harness.channel import ChannelParams
 
 UWB = {"measure": "uwb", "uwb_noise_m": 0.1}
-TURN_SLOW, TURN_FAST = (0.05, -0.05, 0.03), (0.2, -0.2, 0.15)
+TURN_SLOW, TURN_FAST, TURN_03 = (0.05, -0.05, 0.03), (0.2, -0.2, 0.15), (0.3, -0.3, 0.3)
+
+
+def _merge(*tables: dict[str, Any]) -> dict[str, Any]:
+    """Brain override tables merged left to right (nested tables merged, not replaced)."""
+    out: dict[str, Any] = {}
+    for t in tables:
+        for k, v in t.items():
+            out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+#: the pieces of configs/campaigns/ablation.toml
+K8 = {"hypotheses": 8}
+COMBINED = {"task": {"policy": "combined"}}
+UNCERTAINTY = {"cones": {"uncertainty_sigmas": 2.0}}
+START = {"task": {"start_weave_s": 4.0, "start_weave_radps": 0.4}}
+MEMORY = {"hypothesis_memory_s": 30.0}
+YAW_RATE = {"yaw_rate_model": True}
+FULL = _merge(K8, COMBINED, UNCERTAINTY, START, MEMORY, YAW_RATE)
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "dynamics": {
         f"{radio} K={k} {dyn}": {
@@ -39,35 +60,33 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         for k in (1, 8)
         for dyn in ("paper", "ardupilot")
     },
+    # issue 14's pieces beyond the paper, one at a time on top of K = 8 + the combined rule
     "policy": {
         f"{radio} {name}": {"channel": UWB if radio == "uwb" else {}, "brain": brain}
         for radio in ("rssi", "uwb")
         for name, brain in {
-            "K8+combined": {"hypotheses": 8, "task": {"policy": "combined"}},
-            "+unc1": {
-                "hypotheses": 8,
-                "task": {"policy": "combined"},
-                "cones": {"uncertainty_sigmas": 1.0},
-            },
-            "+unc2": {
-                "hypotheses": 8,
-                "task": {"policy": "combined"},
-                "cones": {"uncertainty_sigmas": 2.0},
-            },
-            "+weave4": {
-                "hypotheses": 8,
-                "task": {"policy": "combined", "start_weave_s": 4.0, "start_weave_radps": 0.4},
-            },
-            "+weave8": {
-                "hypotheses": 8,
-                "task": {"policy": "combined", "start_weave_s": 8.0, "start_weave_radps": 0.3},
-            },
-            "+yaw_rate": {
-                "hypotheses": 8,
-                "task": {"policy": "combined"},
-                "yaw_rate_model": True,
-            },
+            "K8+combined": _merge(K8, COMBINED),
+            "+uncertainty": _merge(K8, COMBINED, UNCERTAINTY),
+            "+plausible": _merge(K8, COMBINED, {"cones": {"plausible_nats": 1.0}}),
+            "+start": _merge(K8, COMBINED, START),
+            "+memory": _merge(K8, COMBINED, MEMORY),
+            "+yaw_rate": _merge(K8, COMBINED, YAW_RATE),
+            "full": FULL,
         }.items()
+    },
+    # the chosen combination on turning drones, with and without the yaw-rate prediction
+    "turning": {
+        f"{radio} {name} {label}": {
+            "channel": UWB if radio == "uwb" else {},
+            "brain": brain,
+            "sim": {"yaw_rate_radps": list(rates)},
+        }
+        for radio in ("rssi", "uwb")
+        for name, brain in {
+            "full": FULL,
+            "full-yaw_rate": _merge(K8, COMBINED, UNCERTAINTY, START, MEMORY),
+        }.items()
+        for label, rates in {"still": (0.0,), "fast": TURN_FAST, "w03": TURN_03}.items()
     },
 }
 
