@@ -47,13 +47,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.core import compiled, ekf
-from companion.core.cones import ConeParams, Cones, expansion_angle_rad
+from companion.core.cones import ConeParams, Cones, expansion_angle_rad, uncertainty_margin_m
 from companion.core.frames import ne_to_body
 from companion.core.models import Models, TurningProcessModel
 from companion.core.orca import OrcaParams
 from companion.core.orca_task import decide_orca
 from companion.core.state import N_STATE, VX_I, VX_JRI, Z_I, Z_J, X, Y
-from companion.core.task import TaskParams, decide, towards_centre_ne
+from companion.core.task import (
+    TaskParams,
+    decide,
+    towards_centre_ne,
+    weave_direction_ne,
+    weave_on,
+)
 from companion.core.types import OwnState, Reception, Rule, VelocityCommand
 
 SEQ_MODULUS = 2**32
@@ -168,6 +174,9 @@ class BrainState(NamedTuple):
     hx: NDArray[np.float64] | None = None
     hP: NDArray[np.float64] | None = None
     hll: NDArray[np.float64] | None = None
+    #: with the start manoeuvre (`TaskParams.start_weave_s`): each drone's first and previous
+    #: decision times (..., 2); None otherwise
+    clock_s: NDArray[np.float64] | None = None
 
 
 class BatchDiagnostics(NamedTuple):
@@ -527,15 +536,65 @@ def _filter_hypotheses(
     )
 
 
+def _with_plausible_cones(
+    params: BrainParams, state: BrainState, age: NDArray[np.float64], cones: Cones
+) -> Cones:
+    """The slots' cones followed by one per hypothesis `(..., S + S K)`; a hypothesis' cone is
+    active when its fading log-likelihood is within `cones.plausible_nats` of its slot's best.
+
+    Each is built like the chosen estimate's (extrapolated by the slot's age, eq. 8-12, with
+    the uncertainty margin when that is on), from the hypothesis' own filter.
+    """
+    cp = params.cones
+    hx, hll = state.hx, state.hll  # (..., S, K, 10), (..., S, K)
+    vel = hx[..., VX_JRI : VX_JRI + 2]
+    pos = hx[..., X : Y + 1] + (vel - hx[..., VX_I : VX_I + 2]) * age[..., None, None]
+    dz = hx[..., Z_J] - hx[..., Z_I]
+    rng = np.sqrt(pos[..., 0] ** 2 + pos[..., 1] ** 2 + dz**2)
+    margin = None
+    if cp.uncertainty_sigmas > 0:
+        cov = state.hP[..., X : Y + 1, X : Y + 1]
+        margin = uncertainty_margin_m(pos, cov, cp.uncertainty_sigmas, cp.uncertainty_cap_m)
+    alpha = expansion_angle_rad(rng, cp.radius_m, params.epsilon_alpha_m, cp.kappa_alpha, margin)
+    plausible = hll >= hll.max(axis=-1, keepdims=True) - cp.plausible_nats
+    active = state.active[..., None] & plausible
+    lead = active.shape[:-2]
+    n = active.shape[-2] * active.shape[-1]
+    axis = np.arctan2(pos[..., 1], pos[..., 0]).reshape(*lead, n)
+    return Cones(
+        np.concatenate([cones.apex_mps, vel.reshape(*lead, n, 2)], axis=-2),
+        np.concatenate([cones.axis_rad, axis], axis=-1),
+        np.concatenate([cones.half_angle_rad, 0.5 * alpha.reshape(*lead, n)], axis=-1),
+        np.concatenate([np.asarray(cones.active, dtype=bool), active.reshape(*lead, n)], axis=-1),
+    )
+
+
+def compiled_decision(params: BrainParams) -> bool:
+    """Do the decision kernels implement these params' decision? (The policy's rule; none of the
+    numpy-only switches: uncertainty margins, plausible-hypothesis cones, the start weave.)"""
+    cp = params.cones
+    return (
+        params.task.policy in ("paper", "combined")
+        and cp.uncertainty_sigmas == 0
+        and cp.plausible_nats == 0
+        and not weave_on(params.task)
+    )
+
+
 def decide_step(
     params: BrainParams, state: BrainState, t_s: float, own: OwnArrays
 ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
     """Cones from the (extrapolated) estimates, the room task, the speed clamp.
 
     The paper and combined policies run on the compiled kernels when they are in use (the
-    same numbers).
+    same numbers); the switches beyond that (uncertainty-aware cones, cones of plausible
+    hypotheses, the start manoeuvre) run on numpy. With `cones.uncertainty_sigmas` > 0 each
+    neighbour's cone is widened by its own margin (`cones.uncertainty_margin_m`, from the
+    filter's x-y covariance), computed here as a per-neighbour array before the cones are built.
     """
-    if compiled.enabled() and params.task.policy in ("paper", "combined"):
+    cp = params.cones
+    weave = weave_on(params.task)
+    if compiled.enabled() and compiled_decision(params):
         from companion.core.compiled import brain_glue
 
         return brain_glue.decide_step(params, state, t_s, own)
@@ -547,13 +606,21 @@ def decide_step(
     rel_pos = x[..., X : Y + 1] + (rel_vel - x[..., VX_I : VX_I + 2]) * age[..., None]
     dz = x[..., Z_J] - x[..., Z_I]
     rng = np.sqrt(rel_pos[..., 0] ** 2 + rel_pos[..., 1] ** 2 + dz**2)
-    cp = params.cones
     eps = params.epsilon_alpha_m
-    alpha = expansion_angle_rad(rng, cp.radius_m, eps, cp.kappa_alpha)
+    margin = None
+    if cp.uncertainty_sigmas > 0:
+        cov = state.P[..., X : Y + 1, X : Y + 1]
+        margin = uncertainty_margin_m(rel_pos, cov, cp.uncertainty_sigmas, cp.uncertainty_cap_m)
+    alpha = expansion_angle_rad(rng, cp.radius_m, eps, cp.kappa_alpha, margin)
     # the cones of `build_cones` (eq. 8-12), from arrays that already have the batch shape
     cones = Cones(rel_vel, np.arctan2(rel_pos[..., 1], rel_pos[..., 0]), 0.5 * alpha, state.active)
+    if cp.plausible_nats > 0 and state.hx is not None:
+        cones = _with_plausible_cones(params, state, age, cones)
     pos_ne = np.stack([north, east], axis=-1)
     prev_dir = _command_direction_ne(params, state, pos_ne)
+    if weave:
+        prev_dir, clock = weave_direction_ne(params.task, prev_dir, t_s, state.clock_s)
+        state = state._replace(clock_s=clock)
     own_vel = np.stack([vx, vy], -1)
     if params.task.policy == "orca":  # reciprocal velocity obstacles instead of the cones
         out = decide_orca(
@@ -903,7 +970,8 @@ def _fused_glue(params: BrainParams):
         return None
     from companion.core.compiled import brain_glue
 
-    return brain_glue if brain_glue.fused_supported(params) else None
+    ok = brain_glue.fused_supported(params) and compiled_decision(params)
+    return brain_glue if ok else None
 
 
 def _compiled_glue(params: BrainParams):
