@@ -1,7 +1,8 @@
 """Collision table of a few variants of one cell in the batch simulator; prints JSON + markdown.
 
 Each variant is a name and overrides of the cell (`sim`, `channel`, `brain` tables as in a
-campaign file, plus `decider`: "brain" (default) or "oracle", and `team_size`, `arena_side_m`,
+campaign file, the brain's pieces added to the paper's method unless it names a `method`; plus
+`decider`: "brain" (default) or "oracle", and `team_size`, `arena_side_m`,
 `diameter_m`). For each: the share of runs that collided, collisions per flight hour with an
 exact 95% Poisson interval (`sitl_harness.batch.report.collision_rate`, as in `campaign report`),
 mean flight time and the mean bearing RMSE of the estimates.
@@ -100,7 +101,7 @@ def run_variant(base: dict[str, Any], over: dict[str, Any], seeds: list[int]) ->
         over.get("team_size", base["team_size"]),
         sim=sim,
         channel=channel,
-        brain=over.get("brain", {}),
+        brain={"method": "paper", **over.get("brain", {})},  # pieces on the paper's method
     )
     factory = None
     if over.get("decider", "brain") == "oracle":

@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--after", type=float, default=20.0)
     ap.add_argument("--hypotheses", type=int, default=1)
+    ap.add_argument("--method", default="paper", help="companion.core.methods name [paper]")
     args = ap.parse_args(argv)
     first, last = (int(x) for x in args.seeds.split("-"))
     seeds = list(range(first, last + 1))
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
             sim = SimParams(duration_s=args.duration, yaw_rad=(0.0, 1.0, 2.0))
             cell = Cell(
                 side, diameter, n, sim=sim, channel=ChannelParams(measure=radio, uwb_noise_m=0.1),
-                brain={"hypotheses": args.hypotheses},
+                brain={"method": args.method, "hypotheses": args.hypotheses},
             )  # fmt: skip
             runs = simulate(cell, seeds, with_series=True)
             res = rmse_over_bound(

@@ -22,7 +22,16 @@ __all__ = ["DEFAULT_METHOD", "METHODS", "method_overrides", "override", "with_me
 #: method name -> BrainParams overrides (keep each one literal, here only)
 METHODS: Mapping[str, Mapping[str, Any]] = {
     "paper": {},
-    "swarmlink": {"hypotheses": 8, "task": {"policy": "combined"}, "yaw_rate_model": True},
+    # the ablation of configs/campaigns/ablation.toml (README "Results"): 8 hypotheses whose
+    # likelihoods fade over 30 s, the joint wall + drone rule, a 4 s start weave at 0.4 rad/s,
+    # cones widened by 2 SD of the estimate, the prediction with the own yaw rate
+    "swarmlink": {
+        "hypotheses": 8,
+        "hypothesis_memory_s": 30.0,
+        "task": {"policy": "combined", "start_weave_s": 4.0, "start_weave_radps": 0.4},
+        "cones": {"uncertainty_sigmas": 2.0},
+        "yaw_rate_model": True,
+    },
 }
 
 #: what every front end flies unless told otherwise

@@ -212,8 +212,9 @@ def towards_centre_ne(arena: Arena, pos_ne_m: ArrayLike) -> NDArray[np.float64]:
 
 
 def weave_on(task: TaskParams) -> bool:
-    """Does the start manoeuvre change anything for these settings?"""
-    return task.start_weave_s > 0 and task.start_weave_radps != 0
+    """Does the start manoeuvre change anything for these settings? (It serves the estimates
+    the cones use, so without avoidance the drones fly straight, as the paper's baseline.)"""
+    return task.avoidance and task.start_weave_s > 0 and task.start_weave_radps != 0
 
 
 def weave_direction_ne(

@@ -36,11 +36,14 @@ class OracleDecider:
             self._others = np.zeros((1, 1), dtype=np.intp)
         self._rows = np.arange(n)[:, None]
         self._direction = initial_state((n_runs, n), self.n_slots).direction_ne
+        self._clock: NDArray[np.float64] | None = None
         self._pos: NDArray[np.float64] | None = None
         self._vel: NDArray[np.float64] | None = None
 
     def drop(self, keep: NDArray[np.intp]) -> None:
         self._direction = self._direction[keep]
+        if self._clock is not None:
+            self._clock = self._clock[keep]
 
     def observe_truth(self, pos_ne_m: NDArray[np.float64], vel_ne_mps: NDArray[np.float64]) -> None:
         """True positions and velocities (R, N, 2) of the active runs at this tick."""
@@ -77,13 +80,19 @@ class OracleDecider:
         x[..., Z_J] = h[:, others]
         active = np.full((r, n, s), n > 1)
         state = state._replace(
-            x=x, active=active, last_rx_s=np.full((r, n, s), t_s), direction_ne=self._direction
+            x=x,
+            P=np.zeros_like(state.P),  # perfect knowledge: no uncertainty margin on the cones
+            active=active,
+            last_rx_s=np.full((r, n, s), t_s),
+            direction_ne=self._direction,
+            clock_s=self._clock,  # the start manoeuvre's clock, kept like the direction
         )
         own = OwnArrays(
             own_vel_b[..., 0], own_vel_b[..., 1], yaw, h, pos_ne_m[..., 0], pos_ne_m[..., 1]
         )
         state, cmd, rule, _ = decide_step(self.params, state, t_s, own)
         self._direction = state.direction_ne
+        self._clock = state.clock_s
         est = np.zeros((r, n, n, 2))
         valid = np.zeros((r, n, n), dtype=bool)
         if n > 1:

@@ -247,7 +247,8 @@ def brain_params(cell: Cell) -> BrainParams:
     use r = diameter / 2), then the cell's `brain` table: its `method` (`companion.core.methods`,
     default "swarmlink"; "paper" flies the paper's method bit for bit) and its other keys as
     explicit overrides on top (nested tables for nested groups, e.g.
-    `{"method": "paper", "task": {"policy": "combined"}, "cones": {"kappa_alpha": 2.0}}`)."""
+    `{"method": "paper", "task": {"policy": "combined"}, "cones": {"kappa_alpha": 2.0}}`). A
+    cell without avoidance also sets `task.avoidance = False` (no cones, no start weave)."""
     base = BrainParams(
         cones=ConeParams(radius_m=cell.diameter_m / 2),
         task=TaskParams(arena=Arena.square(cell.arena_side_m)),
@@ -258,7 +259,12 @@ def brain_params(cell: Cell) -> BrainParams:
     values = dict(cell.brain)
     method = values.pop("method", DEFAULT_METHOD)
     try:
-        return with_method(base, method, values, "brain")
+        params = with_method(base, method, values, "brain")
+        if not cell.avoidance:  # hears nothing: the wall rule alone, no manoeuvre for estimates
+            params = dataclasses.replace(
+                params, task=dataclasses.replace(params.task, avoidance=False)
+            )
+        return params
     except ValueError as exc:
         raise ParameterError(str(exc)) from exc
 

@@ -2,11 +2,12 @@
 hypotheses + the combined rule alone no longer collide with the piece on.
 
 Config 11 (4 m arena, 0.5 m MAVs), 3 MAVs at start yaws 0, 1, 2 rad, RSSI (the paper's
-channel), 30 s. The seeds are the runs of 101-140 that collided within 30 s with K = 8 +
-combined and with none of the pieces below (recorded when the pieces were written: K = 8 +
-combined collided in 11 of the 40, uncertainty cones in 7, the start manoeuvre in 6, all of them
-in 8; the sets differ, the chosen seeds are where they agree). Margins: the baseline must
-still collide in at least 5 of the 6, each piece in at most 1.
+channel), 30 s, every piece added to the paper's method. The seeds are the runs of 101-140
+that collided within 30 s with K = 8 + combined and with none of the pieces below (recorded
+when the pieces were written: K = 8 + combined collided in 11 of the 40, uncertainty cones in
+7, the start manoeuvre in 6, all of them in 8; the sets differ, the chosen seeds are where
+they agree). Margins: the baseline must still collide in at least 5 of the 6, each piece in at
+most 1.
 """
 
 import pytest
@@ -14,7 +15,7 @@ import pytest
 from sitl_harness.batch.simulator import Cell, SimParams, simulate
 
 SEEDS = [106, 113, 118, 124, 133, 139]
-BASE = {"hypotheses": 8, "task": {"policy": "combined"}}
+BASE = {"method": "paper", "hypotheses": 8, "task": {"policy": "combined"}}
 PIECES = {
     "uncertainty": {**BASE, "cones": {"uncertainty_sigmas": 2.0}},
     "start": {

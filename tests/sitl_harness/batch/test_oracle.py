@@ -84,3 +84,16 @@ def test_a_campaign_variant_can_be_the_oracle(tmp_path):
         [m["range_rmse_m"] for m in expected], abs=1e-9
     )
     assert all(json.loads(r["params"])["decider"] == "oracle" for r in oracle_rows)
+
+
+def test_the_oracle_knows_exactly_so_uncertainty_margins_change_nothing():
+    """Perfect knowledge has no covariance: the default's uncertainty-aware cones are the plain
+    cones in the oracle (the same flights), and the oracle flying the default never collides."""
+    plain = {"cones": {"uncertainty_sigmas": 0.0}}
+    runs = [
+        simulate(Cell(**CONFIG_11, sim=SIM, brain=b), SEEDS[:3], decider_factory=OracleDecider)
+        for b in ({}, plain)
+    ]
+    assert [m["flight_time_s"] for m in runs[0]] == [m["flight_time_s"] for m in runs[1]]
+    assert [m["coverage"] for m in runs[0]] == [m["coverage"] for m in runs[1]]
+    assert not any(m["collided"] for m in runs[0])
