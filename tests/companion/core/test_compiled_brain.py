@@ -309,3 +309,31 @@ def test_models_the_kernels_do_not_know_take_the_numpy_path():
         np.testing.assert_allclose(cmd.vx_body_mps, cmd_ref.vx_body_mps, rtol=0, atol=1e-9)
         # the Louder model's 6 dB would show far above 1e-9 had a kernel run it as RssiModel
         np.testing.assert_allclose(fast.state.x, ref.state.x, rtol=0, atol=1e-9)
+
+
+def test_a_batch_state_someone_took_is_not_changed_by_later_steps():
+    """A BatchBrain updates its filters in place only while no one else holds its state."""
+    rng = np.random.default_rng(2)
+    r, n = 3, 3
+    brain = BatchBrain(replace(BASE, hypotheses=2), (r, n), n)
+
+    def step(k: int):
+        pos = rng.uniform(0.0, 4.0, (r, n, 2))
+        own = OwnArrays(*rng.normal(0, 0.4, (2, r, n)), np.zeros((r, n)), np.ones((r, n)),
+                        pos[..., 0], pos[..., 1])  # fmt: skip
+        rx = ReceptionArrays.empty((r, n), n)._replace(
+            received=~np.eye(n, dtype=bool)[None].repeat(r, 0),
+            seq=np.full((r, n, n), k + 1), rx_time_s=np.full((r, n, n), 0.2 * k),
+            rssi_dbm=rng.normal(-65.0, 5.0, (r, n, n)),
+        )  # fmt: skip
+        return brain.step(0.2 * k, own, rx)
+
+    for k in range(3):
+        step(k)
+    taken = brain.state
+    kept = _copy(taken)
+    for k in range(3, 6):
+        step(k)
+    for name, a, b in zip(taken._fields, taken, kept, strict=True):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert not np.array_equal(brain.state.x, kept.x)  # the brain itself moved on
