@@ -152,6 +152,7 @@ def main() -> None:
         }
         out["compiled_vs_numpy_cpu"] = round(np_cpu / cpu_s, 2)
         out["identical_rows"] = f"{sum(_same(r, ref[_key(r)]) for r in rows)} of {len(rows)}"
+    _brain_share(full, 0.5)  # load (or compile) the kernels in this process outside the share
     with compiled.use_numpy():
         out["numpy_brain_share"] = round(_brain_share(full, args.slice_s), 3)
     print(
