@@ -71,6 +71,7 @@ arena_side_m = 4.0
 diameter_m = 0.1
 [defaults]
 sim = { duration_s = 15.0 }
+brain = { method = "paper" }
 [variants.rssi]
 [variants.uwb]
 channel = { measure = "uwb" }
@@ -101,7 +102,7 @@ def test_campaign_report_adds_the_bound_ratio_of_every_cell(tmp_path):
     direct = cell_bound_ratio(task.cell, list(task.seeds[:1]), 15.0, 5.0)
     row = next(s for s in summary if s["variant"] == "rssi")
     assert row["pcrb_ratio"] == pytest.approx(direct.ratio, rel=1e-12)
-    assert row["pcrb_ratio"] > 1.0  # a filter does not beat the bound on RSSI
+    assert row["pcrb_ratio"] > 1.0  # the paper's EKF does not beat the bound on RSSI
     assert "RMSE/PCRB" in (out / "tables.txt").read_text()
     assert _bound_ratios(tmp_path, summary).stat().st_size > 10_000  # pcrb.png
     assert main([*argv, "--pcrb-after", "30"]) == 2  # nothing left to compare: refused
