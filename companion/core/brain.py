@@ -570,15 +570,28 @@ def _with_plausible_cones(
 
 
 def compiled_decision(params: BrainParams) -> bool:
-    """Do the decision kernels implement these params' decision? (The policy's rule; none of the
-    numpy-only switches: uncertainty margins, plausible-hypothesis cones, the start weave.)"""
-    cp = params.cones
+    """Do the decision kernels serve these params' decision? The paper and combined rules, with
+    the uncertainty margins and the start weave computed before them (`decide_step`); the cones
+    of plausible hypotheses are numpy's alone."""
+    return params.task.policy in ("paper", "combined") and params.cones.plausible_nats == 0
+
+
+def _extrapolated_position(state: BrainState, age_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each estimate's relative position moved on by its relative velocity over `age_s`."""
+    x = state.x
     return (
-        params.task.policy in ("paper", "combined")
-        and cp.uncertainty_sigmas == 0
-        and cp.plausible_nats == 0
-        and not weave_on(params.task)
+        x[..., X : Y + 1]
+        + (x[..., VX_JRI : VX_JRI + 2] - x[..., VX_I : VX_I + 2]) * age_s[..., None]
     )
+
+
+def _cone_margin_m(
+    params: BrainParams, state: BrainState, rel_pos: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """The uncertainty-aware cones' per-neighbour margin (`cones.uncertainty_margin_m`)."""
+    cp = params.cones
+    cov = state.P[..., X : Y + 1, X : Y + 1]
+    return uncertainty_margin_m(rel_pos, cov, cp.uncertainty_sigmas, cp.uncertainty_cap_m)
 
 
 def decide_step(
@@ -587,8 +600,8 @@ def decide_step(
     """Cones from the (extrapolated) estimates, the room task, the speed clamp.
 
     The paper and combined policies run on the compiled kernels when they are in use (the
-    same numbers); the switches beyond that (uncertainty-aware cones, cones of plausible
-    hypotheses, the start manoeuvre) run on numpy. With `cones.uncertainty_sigmas` > 0 each
+    same numbers), the uncertainty margins and the start manoeuvre computed before them here;
+    the cones of plausible hypotheses run on numpy. With `cones.uncertainty_sigmas` > 0 each
     neighbour's cone is widened by its own margin (`cones.uncertainty_margin_m`, from the
     filter's x-y covariance), computed here as a per-neighbour array before the cones are built.
     """
@@ -597,20 +610,28 @@ def decide_step(
     if compiled.enabled() and compiled_decision(params):
         from companion.core.compiled import brain_glue
 
-        return brain_glue.decide_step(params, state, t_s, own)
+        margin = None
+        if cp.uncertainty_sigmas > 0:
+            age = np.where(
+                state.active, np.clip(t_s - state.last_rx_s, 0.0, params.silence_timeout_s), 0.0
+            )
+            margin = _cone_margin_m(params, state, _extrapolated_position(state, age))
+        if weave:  # the kernels take the direction the task keeps: turn it here
+            north, east = _own_arrays(own)[4:6]
+            prev_dir = _command_direction_ne(params, state, np.stack([north, east], axis=-1))
+            prev_dir, clock = weave_direction_ne(params.task, prev_dir, t_s, state.clock_s)
+            state = state._replace(direction_ne=prev_dir, clock_s=clock)
+        return brain_glue.decide_step(params, state, t_s, own, margin)
     vx, vy, yaw, height, north, east = _own_arrays(own)[:6]
     x = state.x
     age = np.clip(t_s - state.last_rx_s, 0.0, params.silence_timeout_s)
     age = np.where(state.active, age, 0.0)
     rel_vel = x[..., VX_JRI : VX_JRI + 2]
-    rel_pos = x[..., X : Y + 1] + (rel_vel - x[..., VX_I : VX_I + 2]) * age[..., None]
+    rel_pos = _extrapolated_position(state, age)
     dz = x[..., Z_J] - x[..., Z_I]
     rng = np.sqrt(rel_pos[..., 0] ** 2 + rel_pos[..., 1] ** 2 + dz**2)
     eps = params.epsilon_alpha_m
-    margin = None
-    if cp.uncertainty_sigmas > 0:
-        cov = state.P[..., X : Y + 1, X : Y + 1]
-        margin = uncertainty_margin_m(rel_pos, cov, cp.uncertainty_sigmas, cp.uncertainty_cap_m)
+    margin = _cone_margin_m(params, state, rel_pos) if cp.uncertainty_sigmas > 0 else None
     alpha = expansion_angle_rad(rng, cp.radius_m, eps, cp.kappa_alpha, margin)
     # the cones of `build_cones` (eq. 8-12), from arrays that already have the batch shape
     cones = Cones(rel_vel, np.arctan2(rel_pos[..., 1], rel_pos[..., 0]), 0.5 * alpha, state.active)
@@ -970,7 +991,8 @@ def _fused_glue(params: BrainParams):
         return None
     from companion.core.compiled import brain_glue
 
-    ok = brain_glue.fused_supported(params) and compiled_decision(params)
+    plain = params.cones.uncertainty_sigmas == 0 and not weave_on(params.task)
+    ok = plain and brain_glue.fused_supported(params) and compiled_decision(params)
     return brain_glue if ok else None
 
 

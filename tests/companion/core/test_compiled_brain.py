@@ -26,6 +26,7 @@ import pytest
 
 from companion.core import compiled
 from companion.core.brain import BatchBrain, Brain, BrainParams, OwnArrays, ReceptionArrays
+from companion.core.methods import with_method
 from companion.core.task import Arena, TaskParams
 from companion.core.types import NeighbourMessage, OwnState, Reception
 
@@ -40,10 +41,11 @@ VARIANTS = {
     "one_metre": replace(BASE, init_guess="one_metre", hypotheses=4),
     "combined": replace(BASE, task=replace(BASE.task, policy="combined")),
     "turning": replace(BASE, yaw_rate_model=True),
-    # the likely new default: K = 8, the combined policy, the turning prediction
-    "default": replace(
+    "k8_combined_turning": replace(
         BASE, hypotheses=8, yaw_rate_model=True, task=replace(BASE.task, policy="combined")
     ),
+    # the default method: the above + fading memory, uncertainty margins, the start weave
+    "default": with_method(BASE, "swarmlink"),
 }
 
 
@@ -193,6 +195,11 @@ BATCH_VARIANTS = {  # one filter per neighbour: no ties to break
     "gate": replace(BASE, gate_chi2=6.6),
     "combined": VARIANTS["combined"],
     "combined_turning": replace(VARIANTS["combined"], yaw_rate_model=True, gate_chi2=6.6),
+    "margins_weave": replace(  # the default's decision pieces, on one filter per neighbour
+        VARIANTS["combined"],
+        cones=replace(BASE.cones, uncertainty_sigmas=2.0),
+        task=replace(BASE.task, policy="combined", start_weave_s=4.0, start_weave_radps=0.4),
+    ),
 }
 
 
