@@ -464,6 +464,20 @@ class CompanionConfig(_Section):
             raise ValueError("rates.control_hz must be at least rates.radio_hz")
         return self
 
+    def in_force(self, section: str, key: str) -> Any:
+        """The value the daemon uses for `section.key`: the field's when the config set it or
+        no method sets that key, else `task.method`'s (what a ground station must be shown)."""
+        value = getattr(getattr(self, section), key)
+        path = BRAIN_FIELDS.get((section, key))
+        if path is None or key in getattr(self, section).model_fields_set:
+            return value
+        node: Any = method_overrides(self.task.method)
+        for name in path.split("."):
+            if not isinstance(node, Mapping) or name not in node:
+                return value
+            node = node[name]
+        return node
+
     @property
     def radio_spec(self) -> str:
         """The radio spec with {swarm} and {node} filled in."""

@@ -64,7 +64,7 @@ class Param:
     doc: str
 
     def to_float(self, cfg: CompanionConfig) -> float:
-        value = getattr(getattr(cfg, self.section), self.field)
+        value = cfg.in_force(self.section, self.field)  # a method's value where it sets one
         if self.kind == "shutdown":
             return float(_SHUTDOWN.index(value))
         return float(value)
@@ -133,7 +133,7 @@ class DaemonParams:
         """The configuration with `param` set to `value`; ValueError (why) if it is refused."""
         cfg = self._get_cfg()
         new_value = param.from_float(value)
-        old_value = getattr(getattr(cfg, param.section), param.field)
+        old_value = cfg.in_force(param.section, param.field)
         # only what was set: keys left unset keep taking task.method's values (companion.config)
         data = cfg.model_dump(exclude_unset=True)
         data.setdefault(param.section, {})[param.field] = new_value

@@ -407,3 +407,11 @@ def test_written_configs_keep_the_method_deciding_what_was_left_unset(tmp_path):
         cfg.brain_params(), task=dataclasses.replace(cfg.brain_params().task, v_nominal_mps=0.4)
     )
     assert new.brain_params() == want
+    # and it shows what is in force: the method's hypotheses where the config left them unset
+    shown = DaemonParams(lambda: cfg, lambda *a: None)
+    assert shown.get("SWL_HYPOTHESES") == cfg.brain_params().hypotheses > 1
+    paper = drone_config(1, task={"method": "paper"})
+    assert DaemonParams(lambda: paper, lambda *a: None).get("SWL_HYPOTHESES") == 1
+    assert cfg.in_force("ekf", "sigma_rssi_db") == 4.0 and cfg.in_force("task", "policy") == (
+        cfg.brain_params().task.policy
+    )

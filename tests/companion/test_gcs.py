@@ -168,7 +168,9 @@ async def test_a_ground_station_sees_sets_and_commands_the_companion(
                  "SWL_HYPOTHESES"}  # fmt: skip
         await _until(lambda: names <= set(gcs.params), "the parameter list", run)
         assert gcs.params["SWL_SPEED"] == pytest.approx(0.5)
-        assert gcs.params["SWL_AVOID"] == 1.0 and gcs.params["SWL_HYPOTHESES"] == 1.0
+        assert gcs.params["SWL_AVOID"] == 1.0
+        # what is in force: the default method's hypotheses (the config leaves them unset)
+        assert gcs.params["SWL_HYPOTHESES"] == daemon.brain.params.hypotheses
         gcs.conn.param_fetch_one("SWL_D_SAFE")
         await _until(lambda: ("SWL_D_SAFE", pytest.approx(0.25)) in gcs.param_values, "read", run)
 
