@@ -72,6 +72,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "+memory": _merge(K8, COMBINED, MEMORY),
             "+yaw_rate": _merge(K8, COMBINED, YAW_RATE),
             "full": FULL,
+            "full-combined": _merge(K8, UNCERTAINTY, START, MEMORY, YAW_RATE),
         }.items()
     },
     # the chosen combination on turning drones, with and without the yaw-rate prediction
@@ -85,6 +86,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         for name, brain in {
             "full": FULL,
             "full-yaw_rate": _merge(K8, COMBINED, UNCERTAINTY, START, MEMORY),
+            # the paper's policy with every other piece: RSSI's best in the ablation
+            "full-combined": _merge(K8, UNCERTAINTY, START, MEMORY, YAW_RATE),
         }.items()
         for label, rates in {"still": (0.0,), "fast": TURN_FAST, "w03": TURN_03}.items()
     },
