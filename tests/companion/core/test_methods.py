@@ -41,8 +41,10 @@ def test_explicit_overrides_win_over_the_method():
     p = with_method(_base(), "swarmlink", {"hypotheses": 1, "task": {"avoidance": False}})
     assert p.hypotheses == 1 and p.task.avoidance is False
     # the method's other settings stay, nested ones included
-    want = METHODS["swarmlink"]["task"]["policy"]
-    assert p.task.policy == want and p.yaw_rate_model is METHODS["swarmlink"]["yaw_rate_model"]
+    want = METHODS["swarmlink"]["task"]["start_weave_s"]
+    assert (
+        p.task.start_weave_s == want and p.yaw_rate_model is METHODS["swarmlink"]["yaw_rate_model"]
+    )
 
 
 def test_unknown_methods_and_keys_are_refused_by_name():
