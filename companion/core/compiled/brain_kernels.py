@@ -31,6 +31,18 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @njit(**_JIT)
+def _speed_level(lv, sched, s0, max_esc):
+    """Escape speed level lv: 0 is the desired speed s0, then the schedule's levels above s0 and
+    within the cap; -1.0 for a level to skip (`cones.speed_levels`)."""
+    if lv == 0:
+        return s0
+    speed = sched[lv - 1]
+    if speed > s0 and speed <= max_esc + 1e-12:
+        return speed
+    return -1.0
+
+
+@njit(**_JIT)
 def _towards_centre(centre, pn, pe):
     """`task.towards_centre_ne` of one position: unit vector (north when at the centre)."""
     dn, de = centre[0] - pn, centre[1] - pe
@@ -335,12 +347,9 @@ def _combined(
     m = turn_c.shape[0]
     rej = 0
     for lv in range(sched.shape[0] + 1):  # cone-free and wall-respecting, level-major
-        if lv == 0:
-            speed = s0
-        else:
-            speed = sched[lv - 1]
-            if not (speed > s0 and speed <= max_esc + 1e-12):
-                continue
+        speed = _speed_level(lv, sched, s0, max_esc)
+        if speed < 0.0:  # a level not above the desired speed, or above the cap
+            continue
         for k in range(m):
             tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
             ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
@@ -353,12 +362,9 @@ def _combined(
     best = -1
     vx, vy = 0.0, 0.0
     for lv in range(sched.shape[0] + 1):
-        if lv == 0:
-            speed = s0
-        else:
-            speed = sched[lv - 1]
-            if not (speed > s0 and speed <= max_esc + 1e-12):
-                continue
+        speed = _speed_level(lv, sched, s0, max_esc)
+        if speed < 0.0:  # a level not above the desired speed, or above the cap
+            continue
         for k in range(m):
             tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
             ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
@@ -453,12 +459,9 @@ def decide(
                 s0 = min(v_nom, max_esc)
                 found = False
                 for lv in range(sched.shape[0] + 1):
-                    if lv == 0:
-                        speed = s0
-                    else:
-                        speed = sched[lv - 1]
-                        if not (speed > s0 and speed <= max_esc + 1e-12):
-                            continue
+                    speed = _speed_level(lv, sched, s0, max_esc)
+                    if speed < 0.0:  # a level not above the desired speed, or above the cap
+                        continue
                     for k in range(m):
                         tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
                         ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
