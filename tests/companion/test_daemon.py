@@ -179,7 +179,10 @@ def _in_order(kinds: list[str], wanted: list[str]) -> bool:
 def test_fly_follows_commands_and_vehicle_stops_3s_after_sigkill(tmp_path, procs):
     port = free_port(socket.SOCK_DGRAM)
     procs.vehicle(port)
-    cfg_path = write_config(_config(tmp_path, port), tmp_path / "drone.toml")
+    # the paper's method: its commands hold still without neighbours (the default's start weave
+    # turns them for 4 s), so "the vehicle follows each command 1.2 s later" can be checked
+    cfg = _config(tmp_path, port, task={"method": "paper"})
+    cfg_path = write_config(cfg, tmp_path / "drone.toml")
     daemon = procs.start(
         ["-m", "swarmlink", "fly", "--config", str(cfg_path)], ready="started: node 1 flying"
     )

@@ -29,15 +29,24 @@ def run() -> None:
     run_brain()
 
 
+def _kinds():
+    """The parameter kinds whose kernels differ: the paper's method with K = 1 and K > 1 (the
+    fused single-Brain step) and the default method (turning prediction, cone margins, weave)."""
+    from companion.core.brain import BrainParams
+    from companion.core.methods import with_method
+
+    return [BrainParams(hypotheses=1), BrainParams(hypotheses=2), with_method(BrainParams())]
+
+
 def run_brain() -> None:
-    """One Brain step of each kind the daemon and simulator use (K = 1 and K > 1, RSSI and
-    UWB, a new and a known neighbour)."""
-    from companion.core.brain import Brain, BrainParams
+    """One Brain step of each kind the daemon and simulator use (K = 1 and K > 1, the paper's
+    method and the default, RSSI and UWB, a new and a known neighbour)."""
+    from companion.core.brain import Brain
     from companion.core.types import NeighbourMessage, OwnState, Reception
 
-    for k in (1, 2):
-        brain = Brain(BrainParams(hypotheses=k), own_id=0)  # the fused single-Brain step
-        own = OwnState(0.0, 0.1, 0.0, 0.0, 1.0, 1.0, 1.0)
+    for params in _kinds():
+        brain = Brain(params, own_id=0)
+        own = OwnState(0.0, 0.1, 0.0, 0.0, 1.0, 1.0, 1.0, 0.05)
         for t in (0.0, 0.2):
             msg = NeighbourMessage(1, int(t * 10) + 1, 0.0, 0.1, 0.5, 1.0)
             brain.step(t, own, [Reception(msg, t, rssi_dbm=-65.0, range_m=1.5)])
@@ -46,11 +55,11 @@ def run_brain() -> None:
 
 def run_batch() -> None:
     """One `BatchBrain` step (the simulator's batched ingest and decision kernels)."""
-    from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
+    from companion.core.brain import BatchBrain, OwnArrays, ReceptionArrays
 
-    for k in (1, 2):
-        brain = BatchBrain(BrainParams(hypotheses=k), (1, 2), 1)
-        own = OwnArrays(*(np.full((1, 2), v) for v in (0.0, 0.1, 0.0, 1.0, 1.0, 1.0)))
+    for params in _kinds():
+        brain = BatchBrain(params, (1, 2), 1)
+        own = OwnArrays(*(np.full((1, 2), v) for v in (0.0, 0.1, 0.0, 1.0, 1.0, 1.0, 0.05)))
         rx = ReceptionArrays.empty((1, 2), 1)._replace(
             received=np.ones((1, 2, 1), bool), rssi_dbm=np.full((1, 2, 1), -65.0)
         )

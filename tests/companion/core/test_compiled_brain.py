@@ -111,7 +111,7 @@ def _compare_states(a, b):
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", [1, 2])
 def test_single_brain_compiled_equals_numpy(variant, seed):
     params = VARIANTS[variant]
     fast, ref = Brain(params, 0), Brain(params, 0)

@@ -90,8 +90,9 @@ def test_the_oracle_knows_exactly_so_uncertainty_margins_change_nothing():
     """Perfect knowledge has no covariance: the default's uncertainty-aware cones are the plain
     cones in the oracle (the same flights), and the oracle flying the default never collides."""
     plain = {"cones": {"uncertainty_sigmas": 0.0}}
+    sim = SimParams(duration_s=30.0, yaw_rad=(0.0, 1.0, 2.0))
     runs = [
-        simulate(Cell(**CONFIG_11, sim=SIM, brain=b), SEEDS[:3], decider_factory=OracleDecider)
+        simulate(Cell(**CONFIG_11, sim=sim, brain=b), SEEDS[:3], decider_factory=OracleDecider)
         for b in ({}, plain)
     ]
     assert [m["flight_time_s"] for m in runs[0]] == [m["flight_time_s"] for m in runs[1]]
