@@ -83,12 +83,15 @@ def test_bad_endpoints_are_refused_with_the_reason(spec):
         parse_endpoint(spec)
 
 
-def test_discovers_shows_records_and_survives_garbage_and_a_vehicle_that_disappears(tmp_path):
+def test_discovers_shows_records_and_survives_garbage_and_a_vehicle_that_disappears(
+    tmp_path, request
+):
     port = free_port(UDP)
     record = tmp_path / "ground.mcap"
     out = io.StringIO()
     with fake_swarm(port, "--silent-after-s", "3:3", "--estimate-hz", "10"):
         recorder = GroundRecorder(record)
+        request.addfinalizer(recorder.close)  # closed even when an assertion fails (idempotent)
         endpoint = parse_endpoint(f"udpin:127.0.0.1:{port}")
         with Ground([endpoint], recorder=recorder, out=out, lost_after_s=2.0) as g:
 
@@ -99,6 +102,8 @@ def test_discovers_shows_records_and_survives_garbage_and_a_vehicle_that_disappe
                     s in v and v[s].companion is not None and {1, 2, 3} - {s} <= set(
                         e for e, est in v[s].companion.estimates.items() if est.complete
                     )
+                    # the vehicle's own heartbeat and battery, which arrive on their own schedule
+                    and v[s].mode != "-" and v[s].battery_pct is not None
                     for s in (1, 2, 3)
                 )  # fmt: skip
 
