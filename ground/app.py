@@ -22,8 +22,9 @@ from typing import Any, TextIO
 from ground import companion_link as cl
 from ground.endpoints import Endpoint, EndpointLink
 from ground.record import GroundRecorder
+from ground.streams import StreamRequests
 from ground.table import render
-from ground.view import LOST_AFTER_S, Event, SwarmView
+from ground.view import LOST_AFTER_S, Event, SwarmView, is_autopilot_heartbeat
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,7 @@ class Ground:
         ]
         self._by_name = {link.name: link for link in self.links}
         self._watchers: list[Callable[[Any, int], None]] = []
+        self.streams = StreamRequests()  #: asks each vehicle for its telemetry (ArduPilot)
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -114,7 +116,11 @@ class Ground:
                 text = f"endpoint {name}: {'up' if up else 'down'} ({why})"
                 self._say(Event(t_s, 0, "endpoint_up" if up else "endpoint_down", text))
                 continue
+            before = self.view.vehicles.get(msg.get_srcSystem())
+            back = before is not None and before.lost
             self.view.handle(msg, name, t_s)
+            if msg.get_type() == "HEARTBEAT" and is_autopilot_heartbeat(msg):
+                self._request_streams(msg, name, t_s, back)
             if self.recorder is not None:
                 self.recorder.message(msg, name, t_s)
             for watch in list(self._watchers):
@@ -123,6 +129,22 @@ class Ground:
         for event in self.view.events():
             self._say(event)
         return n
+
+    def _request_streams(self, heartbeat: Any, link_name: str, t_s: float, back: bool) -> None:
+        """Ask a vehicle for its streams on the link it was heard on, when they are due."""
+        sysid, compid = heartbeat.get_srcSystem(), heartbeat.get_srcComponent()
+        v = self.view.vehicles.get(sysid)
+        link = self._by_name.get(link_name)
+        if v is None or link is None:
+            return
+        if not self.streams.due(sysid, t_s, v.position_t_s, v.attitude_t_s, back):
+            return
+        for msg_id, interval_us in self.streams.intervals_us():
+            link.send(
+                lambda mav, m=msg_id, i=interval_us: mav.command_long_encode(
+                    sysid, compid, 511, 0, m, i, 0, 0, 0, 0, 0
+                )  # MAV_CMD_SET_MESSAGE_INTERVAL
+            )
 
     def _say(self, event: Event) -> None:
         who = f"system {event.system_id}: " if event.system_id and event.kind == "text" else ""

@@ -80,6 +80,7 @@ class Vehicle:
     yaw_rad: float = math.nan
     position_source: str = ""  #: "local" or "global"
     position_t_s: float = math.nan
+    attitude_t_s: float = math.nan
     companion: Companion | None = None
 
     @property
@@ -123,8 +124,8 @@ class SwarmView:
         self.messages += 1
         v = self.vehicles.get(sysid)
         if v is None:
-            if kind != "HEARTBEAT":
-                return  # a system is found by its heartbeat
+            if kind != "HEARTBEAT" or not is_autopilot_heartbeat(msg):
+                return  # a vehicle is found by its autopilot's heartbeat, not a helper's
             v = self.vehicles[sysid] = Vehicle(sysid)
             self._event(now_s, sysid, "vehicle_found", f"system {sysid} heard on {endpoint}")
         v.endpoint = endpoint
@@ -169,6 +170,7 @@ class SwarmView:
             v.position_source, v.position_t_s = "global", now_s
         elif kind == "ATTITUDE":
             v.yaw_rad = float(msg.yaw)
+            v.attitude_t_s = now_s
 
     def _companion_message(self, v: Vehicle, msg: Any, kind: str, now_s: float) -> None:
         c = v.companion
@@ -267,6 +269,21 @@ class SwarmView:
 
     def _event(self, t_s: float, sysid: int, kind: str, text: str, severity: int = 6) -> None:
         self._events.append(Event(t_s, sysid, kind, text, severity))
+
+
+#: HEARTBEAT types that are never a vehicle: a GCS, an onboard computer (companion, helper)
+_NOT_VEHICLE_TYPES = frozenset({6, 18})  # MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER
+
+
+def is_autopilot_heartbeat(msg: Any) -> bool:
+    """True for an autopilot's HEARTBEAT: not a companion's (component 191), not one of a
+    component that says it is no autopilot (MAV_AUTOPILOT_INVALID), a GCS or an onboard
+    computer (a harness helper, a router)."""
+    return (
+        msg.get_srcComponent() != cl.COMPANION_COMPONENT
+        and msg.autopilot != 8  # MAV_AUTOPILOT_INVALID
+        and msg.type not in _NOT_VEHICLE_TYPES
+    )
 
 
 def _project(lat: float, lon: float, origin: tuple[float, float]) -> tuple[float, float]:

@@ -119,10 +119,14 @@ class VehicleServer:
         self.routes: dict[tuple[int, int], set[int]] = {}  #: (system, component) -> links
         self.forwarded = 0
         self.rng = np.random.default_rng([cfg.seed, cfg.system_id])
-        self.rates_hz: dict[int, float] = dict(_DEFAULT_RATES[cfg.flavour])
+        defaults = dict(_DEFAULT_RATES[cfg.flavour])
         if cfg.distance_sensor:
-            self.rates_hz[mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR] = 10.0
-        self._next_due: dict[int, float] = {}
+            defaults[mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR] = 10.0
+        #: per port, message id -> rate (Hz): like ArduPilot, a port gets the streams asked for
+        #: on that port (SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM received there)
+        self.port_rates_hz: list[dict[int, float]] = [dict(defaults) for _ in self.links]
+        self._next_due: list[dict[int, float]] = [{} for _ in self.links]
+        self._rx_link = 0  #: the port the message being handled arrived on
         self.ignored = 0  # valid MAVLink that this vehicle does not act on
 
     def _link(self, index: int, endpoint: Any) -> MavlinkTransport:
@@ -137,12 +141,22 @@ class VehicleServer:
     def malformed(self) -> int:
         return self.codec.malformed
 
+    @property
+    def stray(self) -> int:
+        return self.codec.stray
+
+    @property
+    def rates_hz(self) -> dict[int, float]:
+        """The streams of the companion's port (port 0)."""
+        return self.port_rates_hz[0]
+
     # -- receiving --------------------------------------------------------------------------
 
     def _on_bytes(self, link: int, peer: Hashable, data: bytes) -> None:
         for msg in self.codec.feed(peer, data):
             try:
                 if self._route(link, msg):
+                    self._rx_link = link
                     self._handle(msg)
             except Exception:  # a bad message must never stop the vehicle
                 log.exception("vehicle %d: error handling %s", self.cfg.system_id, msg.get_type())
@@ -198,7 +212,7 @@ class VehicleServer:
             if self._for_me(msg.target_system, msg.target_component):
                 rate = float(msg.req_message_rate) if msg.start_stop else 0.0
                 for mid in (30, 32, 33, 1):
-                    self.rates_hz[mid] = rate
+                    self.port_rates_hz[self._rx_link][mid] = rate
         elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
             if self._for_me(msg.target_system, msg.target_component):
                 self._param(msg)
@@ -323,13 +337,14 @@ class VehicleServer:
             return UNSUPPORTED
         if math.isnan(interval_us):
             return DENIED
+        rates = self.port_rates_hz[self._rx_link]  # the asking port's streams only
         if interval_us < 0:
-            self.rates_hz[msg_id] = 0.0
+            rates[msg_id] = 0.0
         elif interval_us == 0:
-            self.rates_hz[msg_id] = _DEFAULT_RATES[self.cfg.flavour].get(msg_id, 0.0)
+            rates[msg_id] = _DEFAULT_RATES[self.cfg.flavour].get(msg_id, 0.0)
         else:
-            self.rates_hz[msg_id] = min(1e6 / interval_us, self.cfg.rate_hz)
-        self._next_due.pop(msg_id, None)
+            rates[msg_id] = min(1e6 / interval_us, self.cfg.rate_hz)
+        self._next_due[self._rx_link].pop(msg_id, None)
         return ACCEPTED
 
     def _request_message(self, msg_id: int) -> int:
@@ -426,15 +441,21 @@ class VehicleServer:
         return None
 
     def _stream(self, now: float) -> None:
-        for msg_id, rate in list(self.rates_hz.items()):
-            if rate <= 0:
-                continue
-            due = self._next_due.get(msg_id, now)
-            if now >= due:
-                msg = self._message(msg_id, now)
-                if msg is not None:
-                    self._send(msg)
-                self._next_due[msg_id] = max(due + 1.0 / rate, now)
+        built: dict[int, bytes | None] = {}  # one message per id and tick, whatever the ports
+        ports = zip(self.links, self.port_rates_hz, self._next_due, strict=True)
+        for link, rates, next_due in ports:
+            for msg_id, rate in list(rates.items()):
+                if rate <= 0:
+                    continue
+                due = next_due.get(msg_id, now)
+                if now >= due:
+                    if msg_id not in built:
+                        msg = self._message(msg_id, now)
+                        built[msg_id] = None if msg is None else self.codec.pack(msg)
+                    data = built[msg_id]
+                    if data is not None:
+                        link.send(data)
+                    next_due[msg_id] = max(due + 1.0 / rate, now)
 
     def _flush_texts(self) -> None:
         for severity, text in self.vehicle.texts:

@@ -1,10 +1,12 @@
 """MAVLink 2 framing with pymavlink's generated dialect: one encoder, one parser per peer.
 
 Malformed bytes (bad CRC, truncated frames, unknown garbage) never raise: they are counted in
-`malformed` and parsing resumes at the next frame. With a `MavlinkSigning`, every packet sent
-is signed and every packet received is checked (MAVLink 2 signing, see
-`companion.autopilot.signing`): refusals are counted per reason in `signing_stats`, apart from
-`malformed`. Shared by the client backend and the vehicle.
+`malformed` and parsing resumes at the next frame. Bytes before a frame's start marker that are
+no MAVLink at all (ArduPilot SITL prints its boot console, "Init ArduCopter ...", on SERIAL0)
+are counted apart, in `stray` (runs of such bytes, pymavlink's "Bad prefix"). With a
+`MavlinkSigning`, every packet sent is signed and every packet received is checked (MAVLink 2
+signing, see `companion.autopilot.signing`): refusals are counted per reason in
+`signing_stats`, apart from `malformed`. Shared by the client backend and the vehicle.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ SIGNING_REASONS = (
     "stale_stream",  #: a new stream more than a minute behind our time: refused
 )
 _INVALID_SIGNATURE = "Invalid signature"  # pymavlink's BAD_DATA reason for a refused packet
+_BAD_PREFIX = "Bad prefix"  # pymavlink's BAD_DATA reason for bytes that start no frame
 _TIMESTAMP = struct.Struct("<IH")
 
 
@@ -84,6 +87,7 @@ class MavlinkCodec:
             self._state.timestamp = signing_timestamp(wall_clock())
         self._signed_packet = False
         self.malformed = 0
+        self.stray = 0  #: runs of non-MAVLink bytes between frames (console text, line noise)
         self.received = 0
         self.signing_stats: Counter[str] = Counter()
 
@@ -128,7 +132,10 @@ class MavlinkCodec:
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA" or m.get_msgId() < 0:
-                if getattr(m, "reason", "") != _INVALID_SIGNATURE:  # those are counted apart
+                reason = getattr(m, "reason", "")
+                if reason == _BAD_PREFIX:
+                    self.stray += 1
+                elif reason != _INVALID_SIGNATURE:  # those are counted apart
                     self.malformed += 1
             else:
                 good.append(m)

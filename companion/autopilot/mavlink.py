@@ -120,8 +120,9 @@ class MavlinkAutopilot(Autopilot):
         self.setpoints_sent = 0
         self.out_of_order = 0  #: LOCAL_POSITION_NED samples older than the last one, dropped
         self.handler_errors = 0  #: messages whose handling raised (logged; should stay 0)
-        #: HEARTBEAT system_status of the companion component (the daemon says what it does)
-        self.system_status = mavlink2.MAV_STATE_ACTIVE
+        #: HEARTBEAT system_status of the companion component: STANDBY until the daemon says
+        #: otherwise (ACTIVE only while it commands the vehicle)
+        self.system_status = mavlink2.MAV_STATE_STANDBY
         #: called with each request a GCS addresses to component 191 (params, commands)
         self.gcs_listener: Callable[[Any], None] | None = None
         #: called with the size in bytes of each heartbeat sent (a GCS traffic budget counts it)
@@ -155,11 +156,17 @@ class MavlinkAutopilot(Autopilot):
         """How many malformed MAVLink frames were received (and ignored)."""
         return self._codec.malformed
 
+    @property
+    def stray(self) -> int:
+        """Runs of received bytes that were no MAVLink at all (console text, line noise)."""
+        return self._codec.stray
+
     def link_stats(self) -> dict[str, object]:
         """Counters of the link: messages received, malformed frames, signature checks."""
         return {
             "received": self._codec.received,
             "malformed": self._codec.malformed,
+            "stray": self._codec.stray,
             "signing": "required" if self._codec.signing and self._codec.signing.require
             else "accepting unsigned" if self._codec.signing else "off",
             "signature_checks": dict(self._codec.signing_stats),

@@ -8,12 +8,15 @@ on zenoh for the air node), plus the MAVLink connection string its daemon uses:
   free loopback port, a second (GCS) port for the run's ground station (`gcs_ports`; it routes
   between the two as ArduPilot does), truth published by the vehicle itself.
 - `ardupilot`: stock ArduPilot Copter SITL (`arducopter`), instance `-I i`, MAVLink on TCP
-  5760 + 10 i (SERIAL0, its first port: it boots once a client connects there), truth read by a
-  bridge from its spare port 5762 + 10 i (SERIAL1: SIMSTATE, the simulator's own state, else
-  LOCAL_POSITION_NED, the EKF's; `TruthAssembler`), the ground station on 5763 + 10 i (SERIAL2),
-  each instance in its own working directory
-  (eeprom.bin), `--sysid` = swarm id, homes at the arena corners converted to lat/lon around one
-  shared origin. See FACTS.md for its start-up timing (about 42 s before GUIDED arming).
+  5760 + 10 i (SERIAL0, the daemon's; `--serial0 tcp:0` so it boots without waiting for that
+  client), truth read by a bridge from its spare port 5762 + 10 i (SERIAL1: SIMSTATE, the
+  simulator's own state, else LOCAL_POSITION_NED, the EKF's; `TruthAssembler`), the ground
+  station on 5763 + 10 i (SERIAL2), each instance in its own working directory (eeprom.bin),
+  `--sysid` = swarm id, homes at the arena corners converted to lat/lon around one shared
+  origin. Its EKF needs about 42 s of simulated time before GUIDED arming: the bridge boots it
+  at `boot_speedup` (SIM_SPEEDUP, a position after about 5 s of wall time at 10x), sets it back
+  to real time once the EKF's position flows, and only then publishes truth, so the daemons
+  start on a booted vehicle flying in real time (`boot_ardupilot`).
 - `px4`: PX4 SITL with its SIH model (`px4 -i i`), MAVLink onboard link UDP 14540 + i for the
   daemon; truth through a bridge on its GCS link (the bridge sends to UDP 18570 + i first), so
   no ground link. Untested here: no PX4 build was available.
@@ -35,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from sitl_harness.errors import ParameterError
+from sitl_harness.fullstack.ardupilot_boot import MAV_PARAM_TYPE_REAL32, SPEEDUP_PARAM, SpeedupBoot
 from sitl_harness.fullstack.processes import ChildSpec
 from sitl_harness.truth import TruthPose
 
@@ -235,8 +239,7 @@ class ArduPilotLauncher(Launcher):
     """Stock ArduPilot Copter SITL instances plus one truth bridge each (see module docstring)."""
 
     name = "ardupilot"
-    takeoff_timeout_s = 120.0  # ~42 s until its EKF uses GPS, then arming and climb
-    truth_before_daemons = False  # it boots when its daemon connects to 5760 + 10 i
+    takeoff_timeout_s = 60.0  # booted before the daemons start: arming checks, then the climb
 
     def __init__(
         self,
@@ -246,6 +249,7 @@ class ArduPilotLauncher(Launcher):
         model: str = "+",
         speedup: float = 1.0,
         origin: Sequence[float] = DEFAULT_ORIGIN_LAT_LON_ALT,
+        boot_speedup: float = 10.0,
     ):
         super().__init__(ctx)
         binary = Path(binary)
@@ -256,6 +260,7 @@ class ArduPilotLauncher(Launcher):
             )
         self.binary, self.defaults, self.model = binary, defaults, model
         self.speedup, self.origin = speedup, tuple(origin)
+        self.boot_speedup = boot_speedup
 
     @staticmethod
     def mavlink_port(slot: DroneSlot) -> int:
@@ -281,6 +286,7 @@ class ArduPilotLauncher(Launcher):
             f"-I{slot.index}",
             "--home", f"{lat:.8f},{lon:.8f},{self.origin[2]:.2f},{heading_deg:.1f}",
             "--sysid", str(slot.node_id),
+            "--serial0", "tcp:0",  # boot now, not when the daemon connects
             "-w",
         ]  # fmt: skip
         if self.defaults is not None:
@@ -296,6 +302,8 @@ class ArduPilotLauncher(Launcher):
                 "--home", f"{slot.home_ne_m[0]},{slot.home_ne_m[1]}",
                 "--swarm", self.ctx.swarm,
                 "--zenoh", self.ctx.zenoh_endpoint,
+                "--boot-speedup", f"{self.boot_speedup:g}",
+                "--run-speedup", f"{self.speedup:g}",
             ],
             stage=1,
             dump_stacks_on_hang=True,
@@ -447,12 +455,15 @@ def truth_bridge(
     mavlink: str, node: str, home_ne_m: tuple[float, float], swarm: str, zenoh_endpoint: str,
     sysid: int | None = None, rate_hz: float = 25.0,
     origin: Sequence[float] = DEFAULT_ORIGIN_LAT_LON_ALT,
+    boot: SpeedupBoot | None = None,
 ) -> None:  # fmt: skip
     """Read a real SITL's pose over MAVLink and publish it as `TruthPose` (until killed).
 
     `TruthAssembler` picks the source: SIMSTATE (converted around `origin`, the point the
     SITL's home was placed around) when the SITL sends it, else LOCAL_POSITION_NED, whose
     origin is the SITL's own home: adding `home_ne_m` puts it in the shared arena frame.
+    With `boot` (ArduPilot), the SITL is booted fast first (`SpeedupBoot`) and nothing is
+    published before it is done: the run starts its daemons once every truth flows.
     """
     import time
 
@@ -470,7 +481,8 @@ def truth_bridge(
     pub = session.declare_publisher(truth_key(swarm, node))
     while True:  # ArduPilot opens its spare port only once its daemon connected to the first
         try:
-            link = mavutil.mavlink_connection(mavlink, source_system=250, source_component=191)
+            # a harness helper, not a companion: the ground must not take it for one
+            link = mavutil.mavlink_connection(mavlink, source_system=250, source_component=25)
             break
         except ConnectionRefusedError:
             print(f"truth bridge {node}: {mavlink} refused the connection, retrying", flush=True)
@@ -493,7 +505,9 @@ def truth_bridge(
                 target, 1, 511, 0, msg_id, 1e6 / rate_hz, 0, 0, 0, 0, 0
             )  # MAV_CMD_SET_MESSAGE_INTERVAL
 
-    print(f"truth bridge {node}: publishing", flush=True)
+    booting = boot is not None
+    print(f"truth bridge {node}: " + ("booting fast" if booting else "publishing"), flush=True)
+    t_start = time.monotonic()
     last_hb = last_request = -math.inf
     while True:
         now = time.monotonic()
@@ -503,17 +517,29 @@ def truth_bridge(
         if now - truth.last_position_t_s > 2.0 and now - last_request >= 2.0:
             request_streams()  # until positions flow (ArduPilot: ~42 s after boot), and again
             last_request = now  # whenever they stop
+        if booting and boot is not None:
+            value = boot.param_set_due(now)
+            if value is not None:
+                link.mav.param_set_send(target, 1, SPEEDUP_PARAM.encode(), value,
+                                        MAV_PARAM_TYPE_REAL32)  # fmt: skip
         msg = link.recv_match(  # blocking: without it pymavlink returns at once (a busy loop)
-            type=["LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT", "SIMSTATE"],
-            blocking=True, timeout=1.0,
+            type=["LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT", "SIMSTATE", "PARAM_VALUE"],
+            blocking=True, timeout=0.2 if booting else 1.0,
         )  # fmt: skip
         if msg is None:
             continue
+        if boot is not None:
+            boot.feed(msg)
+            if booting and boot.done:
+                booting = False
+                print(f"truth bridge {node}: booted in {time.monotonic() - t_start:.1f} s "
+                      f"(SIM_SPEEDUP {boot.boot_speedup:g} -> {boot.run_speedup:g}); "
+                      "publishing", flush=True)  # fmt: skip
         pose = truth.feed(msg, time.monotonic())
         if truth.note:
             print(f"truth bridge {node}: {truth.note}", flush=True)
             truth.note = ""
-        if pose is not None:
+        if pose is not None and not booting:
             pub.put(pose.encode())
 
 
@@ -530,6 +556,13 @@ def _main(argv: Sequence[str] | None = None) -> int:
     tb.add_argument("--zenoh", required=True)
     tb.add_argument("--sysid", type=int, default=None)
     tb.add_argument(
+        "--boot-speedup",
+        type=float,
+        default=None,
+        help="boot an ArduPilot SITL at this SIM_SPEEDUP, then --run-speedup",
+    )
+    tb.add_argument("--run-speedup", type=float, default=1.0)
+    tb.add_argument(
         "--origin", default=",".join(f"{v:g}" for v in DEFAULT_ORIGIN_LAT_LON_ALT[:2]),
         help="LAT,LON the SITL homes were placed around (SIMSTATE is converted around it)",
     )  # fmt: skip
@@ -540,6 +573,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
         truth_bridge(
             args.mavlink, args.node, (north, east), args.swarm, args.zenoh, args.sysid,
             origin=origin,
+            boot=None if args.boot_speedup is None
+            else SpeedupBoot(args.boot_speedup, args.run_speedup),
         )  # fmt: skip
     except KeyboardInterrupt:
         return 0

@@ -314,12 +314,19 @@ class SwarmRun:
         ctx = launchers.LaunchContext(self.sc.swarm, endpoint, self.out_dir)
         if self.sc.autopilot == "ardupilot":
             ap = self.sc.ardupilot
-            if ap.defaults is None:
+            defaults = ap.defaults
+            beside = ap.binary.parent / "copter.parm" if ap.binary is not None else None
+            if defaults is None and beside is not None and beside.is_file():
+                defaults = beside
+                self.live.message(f"ArduPilot SITL defaults: {beside} (beside the binary)")
+            elif defaults is None:
                 self.live.message(
                     "warning: no --defaults parameter file for ArduPilot SITL; stock SITL is "
                     "normally started with Tools/autotest/default_params/copter.parm"
                 )
-            return launchers.ArduPilotLauncher(ctx, ap.binary, ap.defaults, ap.model, ap.speedup)
+            return launchers.ArduPilotLauncher(
+                ctx, ap.binary, defaults, ap.model, ap.speedup, boot_speedup=ap.boot_speedup
+            )
         if self.sc.autopilot == "px4":
             return launchers.Px4Launcher(ctx, self.sc.px4.binary)
         v = self.sc.vehicle

@@ -75,6 +75,10 @@ class ArduPilotSection(_Section):
     defaults: Path | None = Field(None, description="parameter file (e.g. copter.parm)")
     model: str = "+"
     speedup: float = Field(1.0, gt=0, le=1, description="only real time is supported here")
+    boot_speedup: float = Field(
+        10.0, ge=1, le=20,
+        description="SIM_SPEEDUP while it boots (until its EKF has a position), then `speedup`",
+    )  # fmt: skip
 
 
 class Px4Section(_Section):

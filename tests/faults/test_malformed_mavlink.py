@@ -98,9 +98,9 @@ async def test_the_vehicle_survives_and_counts_malformed_and_absurd_mavlink(capl
                 await send_paced(lambda f: noise.sendto(f, addr), broken)
                 await send_paced(lambda f: insider.sendto(f, addr), absurd)
                 deadline = asyncio.get_running_loop().time() + 20.0
-                while v.setpoints_refused < n_setpoints or server.malformed < 100:
+                while v.setpoints_refused < n_setpoints or server.malformed + server.stray < 100:
                     assert asyncio.get_running_loop().time() < deadline, (
-                        v.setpoints_refused, server.malformed,
+                        v.setpoints_refused, server.malformed, server.stray,
                     )  # fmt: skip
                     await asyncio.sleep(0.02)
             # nothing absurd was acted on; the state and the stream rates stay finite
@@ -119,8 +119,11 @@ async def test_the_vehicle_survives_and_counts_malformed_and_absurd_mavlink(capl
                     break
                 await asyncio.sleep(0.05)
             assert ap.latest.vn_mps > 0.8 and abs(ap.latest.own.yaw_rad) < 0.05
-    # 280 broken datagrams make 149 bad-data runs when fed in one go (frames swallow others)
-    assert server.malformed >= 100, server.malformed
+    # 280 broken datagrams make 149 bad-data runs when fed in one go (frames swallow others):
+    # broken frames (malformed) and bytes that start no frame at all (stray)
+    assert server.malformed >= 20 and server.malformed + server.stray >= 100, (
+        server.malformed, server.stray,
+    )  # fmt: skip
     assert server.codec.received > 0
     assert no_exceptions(caplog) == []
 
@@ -149,7 +152,10 @@ async def test_a_flying_daemon_survives_and_counts_malformed_mavlink(
             for _ in range(20):
                 server.inject(codec.pack(rng.choice(absurd)))
                 await asyncio.sleep(0.01)
-            await until(lambda: ap.malformed >= 100, "malformed frames counted")  # 142 in one go
+            await until(
+                lambda: ap.malformed >= 20 and ap.malformed + ap.stray >= 100,
+                "malformed frames and stray bytes counted",
+            )  # 142 in one go
             # The absurd LOCAL_POSITION_NED above claims boot time 1000 s; a real sample after it
             # looks like a vehicle reboot and is taken. Wait for that real sample, or the old
             # samples below would be compared with the absurd one instead (a race, seen flaky).
@@ -169,7 +175,8 @@ async def test_a_flying_daemon_survives_and_counts_malformed_mavlink(
             await until(lambda: daemon.stats.setpoints >= resumed, "setpoints after the barrage")
             assert ap.link_ok and server.vehicle.armed and server.vehicle.mode == "GUIDED"
     stats = daemon._stats_dict()
-    assert stats["autopilot_link"]["malformed"] >= 100
+    link = stats["autopilot_link"]  # what the daemon's stop record says of the barrage
+    assert link["malformed"] >= 20 and link["malformed"] + link["stray"] >= 100, link
     assert no_exceptions(caplog) == []
     commands = [r.data for r in read_flightlog(tmp_path / "flight.mcap", {"/command"})]
     values = [c[k] for c in commands for k in ("vn_mps", "ve_mps", "yaw_rad")]

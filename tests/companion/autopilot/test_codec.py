@@ -41,3 +41,18 @@ def test_garbage_and_corruption_are_counted_and_parsing_resumes() -> None:
     assert sum(m.get_type() == "HEARTBEAT" for m in msgs) >= 2
     assert all(m.get_type() != "BAD_DATA" for m in msgs)
     assert isinstance(msgs[0], mavlink2.MAVLink_heartbeat_message)
+
+
+def test_console_text_before_mavlink_is_stray_not_malformed() -> None:
+    """ArduPilot SITL prints its boot console on SERIAL0 before MAVLink starts: those bytes
+    start no frame (stray), they are not broken frames (malformed)."""
+    sender, receiver = MavlinkCodec(1, 1), MavlinkCodec(1, 191)
+    heartbeat = sender.pack(sender.mav.heartbeat_encode(2, 3, 0, 0, 3))
+    data = b"\n\nInit ArduCopter V4.7.0-dev\n\nFree RAM: 131072\n" + heartbeat
+    msgs = receiver.feed("ap", data)
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+    assert receiver.stray >= 1 and receiver.malformed == 0
+    broken = bytearray(sender.pack(sender.mav.heartbeat_encode(2, 3, 0, 0, 3)))
+    broken[-1] ^= 0xFF  # a frame with a bad checksum is malformed
+    receiver.feed("ap", bytes(broken) + heartbeat)
+    assert receiver.malformed == 1
