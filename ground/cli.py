@@ -68,6 +68,10 @@ def _report_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-age-s", type=float, default=report.DEFAULT_MAX_AGE_S)
     p.add_argument("--diameter-m", type=float, default=report.DEFAULT_DIAMETER_M)
     p.add_argument("--arena-m", type=float, help="arena side (default: the square flown)")
+    p.add_argument("--origin", help="LAT,LON of the shared frame's origin for GPS positions "
+                   "(the arena's south-west corner with --arena-m; default: the first fix)")
+    p.add_argument("--airborne-m", type=float, default=report.DEFAULT_AIRBORNE_M,
+                   help="evaluate while every vehicle is at least this high (0: the whole record)")
     p.add_argument("--no-plots", action="store_true")
     return p
 
@@ -86,6 +90,11 @@ def _report(args: argparse.Namespace) -> int:
     from ground.report import write_report
 
     try:
+        origin = _parse_origin(args.origin)
+    except ValueError as exc:
+        print(f"{PROG} report: {exc}", file=sys.stderr)
+        return 2
+    try:
         m = write_report(
             args.record,
             args.out,
@@ -94,6 +103,8 @@ def _report(args: argparse.Namespace) -> int:
             diameter_m=args.diameter_m,
             arena_m=args.arena_m,
             with_plots=not args.no_plots,
+            airborne_m=args.airborne_m,
+            origin=origin,
         )
     except GroundError as exc:
         print(f"{PROG} report: {exc}", file=sys.stderr)

@@ -1,10 +1,12 @@
 """`swarmlink ground report FILE --out DIR`: the paper's real-flight evaluation of a recording.
 
 From a `--record` MCAP (ground/record.py) it rebuilds, on one time grid (`rate_hz`) over the span
-in which every vehicle reports a position:
+in which every vehicle reports a position and flies (every one at least `airborne_m` up, as the
+sim's metrics start once all took off; 0: the whole span):
 
-- truth: each vehicle's position (LOCAL_POSITION_NED, or GLOBAL_POSITION_INT about the first fix)
-  and yaw (ATTITUDE), linearly interpolated (yaw unwrapped);
+- truth: each vehicle's position (GLOBAL_POSITION_INT about `origin` or the first fix: the frame
+  independent autopilots share; LOCAL_POSITION_NED for a vehicle without a fix) and yaw
+  (ATTITUDE), linearly interpolated (yaw unwrapped);
 - estimates: each companion's newest complete estimate (range and bearing, NAMED_VALUE_FLOAT,
   ground.companion_link) of each neighbour, held until a newer one, valid while younger than
   `max_age_s`, as the position in the companion's body frame that the metrics take;
@@ -41,6 +43,7 @@ from ground.view import _project
 DEFAULT_RATE_HZ = 10.0
 DEFAULT_MAX_AGE_S = 3.0  #: an estimate older than this no longer counts (companions send ~1 Hz)
 DEFAULT_DIAMETER_M = 0.5  #: as `swarmlink sim`'s default MAV diameter
+DEFAULT_AIRBORNE_M = 0.5  #: a vehicle this high flies (the span evaluated: all of them fly)
 
 
 @dataclass
@@ -48,6 +51,7 @@ class _Track:
     t_s: list[float] = field(default_factory=list)
     north_m: list[float] = field(default_factory=list)
     east_m: list[float] = field(default_factory=list)
+    height_m: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -66,10 +70,10 @@ class FlightData:
     messages: int = 0
 
 
-def load_flight(path: str | Path) -> FlightData:
-    """Read a ground recording; ReportError if it cannot be read."""
+def load_flight(path: str | Path, origin: tuple[float, float] | None = None) -> FlightData:
+    """Read a ground recording (GPS positions about `origin`, default the first fix);
+    ReportError if it cannot be read."""
     data = FlightData()
-    origin: tuple[float, float] | None = None
     pending: dict[tuple[int, int], dict[str, Any]] = {}
     topics = {TOPIC_PREFIX + t for t in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")}
     topics |= {TOPIC_PREFIX + "ATTITUDE", TOPIC_PREFIX + "NAMED_VALUE_FLOAT"}
@@ -84,14 +88,14 @@ def load_flight(path: str | Path) -> FlightData:
             elif d["compid"] == cl.COMPANION_COMPONENT:
                 continue
             elif kind == "LOCAL_POSITION_NED":
-                _append(data.local[sysid], t, d["x"], d["y"])
+                _append(data.local[sysid], t, d["x"], d["y"], -d["z"])
             elif kind == "GLOBAL_POSITION_INT":
                 lat, lon = d["lat"] / 1e7, d["lon"] / 1e7
                 if lat == 0.0 and lon == 0.0:
                     continue
                 origin = origin or (lat, lon)
                 n, e = _project(lat, lon, origin)
-                _append(data.global_[sysid], t, n, e)
+                _append(data.global_[sysid], t, n, e, d["relative_alt"] / 1000.0)
             elif kind == "ATTITUDE":
                 data.yaw[sysid][0].append(t)
                 data.yaw[sysid][1].append(d["yaw"])
@@ -100,10 +104,11 @@ def load_flight(path: str | Path) -> FlightData:
     return data
 
 
-def _append(track: _Track, t_s: float, north_m: float, east_m: float) -> None:
+def _append(track: _Track, t_s: float, north_m: float, east_m: float, height_m: float) -> None:
     track.t_s.append(t_s)
     track.north_m.append(north_m)
     track.east_m.append(east_m)
+    track.height_m.append(height_m)
 
 
 def _estimate(
@@ -137,11 +142,17 @@ class FlightArrays:
 
 
 def flight_arrays(
-    data: FlightData, rate_hz: float = DEFAULT_RATE_HZ, max_age_s: float = DEFAULT_MAX_AGE_S
+    data: FlightData,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    max_age_s: float = DEFAULT_MAX_AGE_S,
+    airborne_m: float = DEFAULT_AIRBORNE_M,
 ) -> FlightArrays:
-    """Truth and estimates on one grid; ReportError when fewer than two vehicles have both a
-    position and a yaw over a common span."""
-    tracks = data.local if data.local else data.global_
+    """Truth and estimates on one grid while every vehicle flies (`airborne_m`, 0: always);
+    ReportError when fewer than two vehicles have both a position and a yaw over a common span."""
+    # GLOBAL_POSITION_INT is the one frame independent autopilots share (each one's local frame
+    # has its own origin); a vehicle without a fix keeps its LOCAL_POSITION_NED (mocap)
+    tracks = dict(data.local)
+    tracks.update((s, tr) for s, tr in data.global_.items() if len(tr.t_s) >= 2)
     nodes = sorted(s for s, tr in tracks.items() if len(tr.t_s) >= 2 and len(data.yaw[s][0]) >= 2)
     if len(nodes) < 2:
         raise ReportError(
@@ -153,6 +164,15 @@ def flight_arrays(
     if not t1 > t0:
         raise ReportError("the vehicles' positions do not overlap in time")
     t = t0 + np.arange(int(math.floor((t1 - t0) * rate_hz + 1e-9)) + 1) / rate_hz
+    if airborne_m > 0:
+        heights = np.array([np.interp(t, tracks[s].t_s, tracks[s].height_m) for s in nodes])
+        flying = np.flatnonzero(np.all(heights >= airborne_m, axis=0))
+        if flying.size == 0:
+            raise ReportError(
+                f"the vehicles were never all airborne (at least {airborne_m:g} m up) at once; "
+                "pass airborne_m=0 (--airborne-m 0) to evaluate the whole record"
+            )
+        t = t[flying[0] : flying[-1] + 1]
     n = len(nodes)
     pos = np.empty((t.size, n, 2))
     yaw = np.empty((t.size, n))
@@ -308,11 +328,13 @@ def write_report(
     diameter_m: float = DEFAULT_DIAMETER_M,
     arena_m: float | None = None,
     with_plots: bool = True,
+    airborne_m: float = DEFAULT_AIRBORNE_M,
+    origin: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
     """Evaluate `record` and write DIR/report.json (and the PNGs); returns the report."""
     if not Path(record).exists():
         raise ReportError(f"no recording at {record} (make one with `swarmlink ground --record`)")
-    arrays = flight_arrays(load_flight(record), rate_hz, max_age_s)
+    arrays = flight_arrays(load_flight(record, origin), rate_hz, max_age_s, airborne_m)
     arena = SquareArena(arena_m) if arena_m is not None else None
     metrics = evaluate(arrays, diameter_m, arena)
     out = Path(out_dir)

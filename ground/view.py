@@ -3,9 +3,10 @@
 `SwarmView.handle(msg, endpoint, now_s)` updates one `Vehicle` per MAVLink system: its
 autopilot (component 1: mode, armed, battery, position, yaw) and its companion (component 191:
 state, status texts, per-neighbour estimates, parameters; the schema is ground.companion_link).
-Positions are in one shared north-east frame when the vehicles report it: LOCAL_POSITION_NED
-as is (mocap-fed, or SITL vehicles in one arena), or GLOBAL_POSITION_INT projected about a common
-origin (the first fix heard, or the one given). `true_relative` then gives the true range and
+Positions are in one shared north-east frame: GLOBAL_POSITION_INT projected about a common
+origin (the one given, else the first fix heard) whenever a vehicle has a fix, since each
+autopilot's LOCAL_POSITION_NED has its own origin (its EKF origin, usually where it armed);
+LOCAL_POSITION_NED as is for a vehicle without a fix (mocap-fed vehicles sharing one frame). `true_relative` then gives the true range and
 bearing of a neighbour beside the companion's estimate, with the simulator's own function
 (`ground.metrics.true_rel_body_m`).
 
@@ -152,11 +153,11 @@ class SwarmView:
                 v.battery_pct = float(msg.battery_remaining)
             if msg.voltage_battery not in (0, 65535):
                 v.battery_v = msg.voltage_battery / 1000.0
-        elif kind == "LOCAL_POSITION_NED":
+        elif kind == "LOCAL_POSITION_NED" and v.position_source != "global":
             v.north_m, v.east_m, v.down_m = float(msg.x), float(msg.y), float(msg.z)
             v.vn_mps, v.ve_mps = float(msg.vx), float(msg.vy)
             v.position_source, v.position_t_s = "local", now_s
-        elif kind == "GLOBAL_POSITION_INT" and v.position_source != "local":
+        elif kind == "GLOBAL_POSITION_INT":
             lat, lon = msg.lat / 1e7, msg.lon / 1e7
             if lat == 0.0 and lon == 0.0:
                 return  # no fix

@@ -252,7 +252,7 @@ class ArduPilotLauncher(Launcher):
         boot_speedup: float = 10.0,
     ):
         super().__init__(ctx)
-        binary = Path(binary)
+        binary = Path(binary).absolute()  # each instance runs in its own directory
         if not (binary.is_file() and os.access(binary, os.X_OK)):
             raise ParameterError(
                 f"ArduPilot SITL binary {binary} is not an executable file: build `arducopter` "

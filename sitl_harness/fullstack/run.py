@@ -376,7 +376,7 @@ class SwarmRun:
             self.live.message(f"no ground link: the {launcher.name} launcher has no spare port")
         self.ground = Ground(
             endpoints, recorder=recorder, foxglove=fox, out=_MessageLines(self.live),  # type: ignore[arg-type]
-            signing_keys=keys,
+            signing_keys=keys, origin=launchers.DEFAULT_ORIGIN_LAT_LON_ALT[:2],
         ).start()  # fmt: skip
         self.live.message(
             "ground station on "
