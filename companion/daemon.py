@@ -205,6 +205,7 @@ class Daemon:
                         raise DaemonError(f"daemon loop {task.get_name()} failed: {exc}") from exc
             finally:
                 stopper.cancel()
+                self._withheld = self._withheld or "stopping"  # its heartbeat: not commanding
                 self._event("stopping", self.stop_reason or "error", stats=self._stats_dict())
 
     @staticmethod
@@ -545,6 +546,8 @@ class Daemon:
         guided (the pilot's mode always wins: the link's latest heartbeat counts, not only the
         state sample), disarmed, or not airborne yet (a pilot's take-off must finish first)."""
         live = self.autopilot.latest if self.autopilot is not None else None
+        if self._stop.is_set():
+            return "stopping"  # the shutdown action has the vehicle from here on
         if self.ground.paused:
             return "paused"
         if not state.armed:

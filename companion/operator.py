@@ -223,6 +223,9 @@ class OperatorLink:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
+        # the last word: whatever it did, the companion no longer commands the vehicle
+        self.autopilot.system_status = self._status()
+        self.autopilot.send_heartbeat()
         await self.gcs.close()
         self.autopilot.gcs_listener = None
         self.autopilot.on_heartbeat = None

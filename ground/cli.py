@@ -68,10 +68,17 @@ def _report_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-age-s", type=float, default=report.DEFAULT_MAX_AGE_S)
     p.add_argument("--diameter-m", type=float, default=report.DEFAULT_DIAMETER_M)
     p.add_argument("--arena-m", type=float, help="arena side (default: the square flown)")
-    p.add_argument("--origin", help="LAT,LON of the shared frame's origin for GPS positions "
-                   "(the arena's south-west corner with --arena-m; default: the first fix)")
-    p.add_argument("--airborne-m", type=float, default=report.DEFAULT_AIRBORNE_M,
-                   help="evaluate while every vehicle is at least this high (0: the whole record)")
+    p.add_argument(
+        "--origin",
+        help="LAT,LON of the shared frame's origin for GPS positions "
+        "(the arena's south-west corner with --arena-m; default: the first fix)",
+    )
+    p.add_argument(
+        "--airborne-m",
+        type=float,
+        default=report.DEFAULT_AIRBORNE_M,
+        help="evaluate while every vehicle is at least this high (0: the whole record)",
+    )
     p.add_argument("--no-plots", action="store_true")
     return p
 

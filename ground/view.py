@@ -6,7 +6,8 @@ state, status texts, per-neighbour estimates, parameters; the schema is ground.c
 Positions are in one shared north-east frame: GLOBAL_POSITION_INT projected about a common
 origin (the one given, else the first fix heard) whenever a vehicle has a fix, since each
 autopilot's LOCAL_POSITION_NED has its own origin (its EKF origin, usually where it armed);
-LOCAL_POSITION_NED as is for a vehicle without a fix (mocap-fed vehicles sharing one frame). `true_relative` then gives the true range and
+LOCAL_POSITION_NED as is for a vehicle without a fix (mocap-fed vehicles sharing one frame).
+`true_relative` then gives the true range and
 bearing of a neighbour beside the companion's estimate, with the simulator's own function
 (`ground.metrics.true_rel_body_m`).
 

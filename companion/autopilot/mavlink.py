@@ -371,6 +371,7 @@ class MavlinkAutopilot(Autopilot):
         self._start_configure()
 
     def _on_link_down(self) -> None:
+        self._setpoint = None  # nothing is re-sent to whatever answers next (a rebooted vehicle)
         self._local = None  # a new vehicle must report its own state before we trust it
         self._yaw_rad = None
         self._yaw_rate_radps = 0.0
@@ -409,6 +410,10 @@ class MavlinkAutopilot(Autopilot):
     def send_message(self, msg: Any) -> int:
         """Send one message as component 191 (e.g. to a GCS); the bytes it took."""
         return self._send(msg)
+
+    def send_heartbeat(self) -> None:
+        """One companion HEARTBEAT now (besides the 1 Hz ones): a change a GCS should see."""
+        self._send_heartbeat()
 
     def _send_heartbeat(self) -> None:
         mav = self._codec.mav

@@ -21,12 +21,20 @@ def fly_config(tmp_path: Path, sitl: Sitl, name: str, **over: Any) -> Path:
     """A daemon config on the SITL's SERIAL0, alone on a mem radio, in the middle of a 4 m room
     around its home (the autopilot's local origin)."""
     sections: dict[str, Any] = {
-        "autopilot": {"connection": f"tcp:127.0.0.1:{sitl.ports.serial0}",
-                      "connect_timeout_s": 30.0},  # fmt: skip
+        "autopilot": {
+            "connection": f"tcp:127.0.0.1:{sitl.ports.serial0}",
+            "connect_timeout_s": 30.0,
+        },  # fmt: skip
         "radio": {"spec": f"mem:{name}/1"},
         "flight": {"arm_and_takeoff": False, "takeoff_height_m": 1.5, "takeoff_timeout_s": 60.0},
-        "arena": {"north_min_m": 0.0, "north_max_m": 4.0, "east_min_m": 0.0, "east_max_m": 4.0,
-                  "origin_north_m": 2.0, "origin_east_m": 2.0},  # fmt: skip
+        "arena": {
+            "north_min_m": 0.0,
+            "north_max_m": 4.0,
+            "east_min_m": 0.0,
+            "east_max_m": 4.0,
+            "origin_north_m": 2.0,
+            "origin_east_m": 2.0,
+        },  # fmt: skip
         "log": {"path": str(tmp_path / f"{name}.mcap"), "flush_interval_s": 0.25},
         "safety": {"shutdown_action": "handback"},
         "task": {"method": "paper"},  # straight legs: easy to see it follow and stop
@@ -49,7 +57,9 @@ class Fly:
 
     def check(self) -> None:
         if self.proc.poll() is not None:
-            raise AssertionError(f"the daemon exited {self.proc.returncode}: {self.output()[-3000:]}")
+            raise AssertionError(
+                f"the daemon exited {self.proc.returncode}: {self.output()[-3000:]}"
+            )
 
     def output(self) -> str:
         return self.log_path.read_text(errors="replace")

@@ -142,7 +142,12 @@ class Sitl:
                 boot.feed(msg)
 
     def request_streams(self, link: Any, rate_hz: float = 10.0) -> None:
-        for msg_id in (32, 33, 30, 1):  # LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE, SYS_STATUS
+        for msg_id in (
+            32,
+            33,
+            30,
+            1,
+        ):  # LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE, SYS_STATUS
             link.mav.command_long_send(self.sysid, 1, MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
                                        1e6 / rate_hz, 0, 0, 0, 0, 0)  # fmt: skip
 

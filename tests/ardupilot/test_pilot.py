@@ -44,7 +44,9 @@ def test_the_pilot_takes_off_the_daemon_commands_and_yields_to_the_pilot(tmp_pat
                            fly.check)  # fmt: skip
         assert watch.height_m > 1.3  # the take-off was not cancelled by the setpoints
         sitl.gcs.mav.param_set_send(1, 191, b"SWL_SPEED", 0.8, 9)  # through ArduPilot's routing
-        watch.wait(lambda: abs(watch.params.get("SWL_SPEED", 0) - 0.8) < 1e-6, 10, "SWL_SPEED echoed")
+        watch.wait(
+            lambda: abs(watch.params.get("SWL_SPEED", 0) - 0.8) < 1e-6, 10, "SWL_SPEED echoed"
+        )
         watch.wait(lambda: watch.positions[-1][3] > 0.5, 15, "the vehicle to fly the commands")
         time.sleep(2.5)  # a few companion heartbeats while it commands
 
