@@ -9,10 +9,16 @@ rate and the Brain step time (the /command records' `step_s`). A run whose metri
 is not flown again (re-run the command to resume). Larger teams get an arena that keeps the
 3-drone density (side 4 m * sqrt(N / 3), as configs/campaigns/teams.toml).
 
-Usage (the issue's target: 3 and 5 drones, 120 s, 10 seeds, the default method, RSSI):
+Each row also has the range RMSE, the convergence time and the worst border excursion (how far
+a drone's centre went past the arena border, m, from truth.mcap while flying). `--autopilot
+ardupilot --sitl-binary PATH` flies stock ArduPilot SITL instead of the built-in vehicle.
+
+Usage:
   .venv/bin/python scripts/fullstack_table.py --out out/fullstack
   .venv/bin/python scripts/fullstack_table.py --out out/fullstack --radios rssi uwb
   .venv/bin/python scripts/fullstack_table.py --out out/fullstack-paper --method paper
+  .venv/bin/python scripts/fullstack_table.py --out out/vs --drones 3 --radios rssi uwb \
+      --first-seed 0 --seeds 3 --autopilot ardupilot --sitl-binary ../shared/sitl/arducopter
 """
 
 from __future__ import annotations
@@ -29,6 +35,8 @@ from typing import Any
 import numpy as np
 
 from companion.flightlog import FlightLogError, read_flightlog
+from ground.metrics import SquareArena
+from sitl_harness.fullstack.truthlog import read_truth
 
 
 def arena_m(drones: int) -> float:
@@ -43,8 +51,10 @@ def fly(out: Path, radio: str, drones: int, seed: int, args: argparse.Namespace)
     argv = [
         sys.executable, "-m", "swarmlink", "sim", "--drones", str(drones),
         "--arena", str(arena_m(drones)), "--duration", str(args.duration), "--radio", radio,
-        "--seed", str(seed), "--out", str(out), "--live", "off",
+        "--seed", str(seed), "--out", str(out), "--live", "off", "--autopilot", args.autopilot,
     ]  # fmt: skip
+    if args.sitl_binary is not None:
+        argv += ["--sitl-binary", str(args.sitl_binary)]
     if args.method:
         argv += ["--set", f'method="{args.method}"']
     t0 = time.monotonic()
@@ -81,6 +91,25 @@ def realtime(out: Path, control_hz: float) -> dict[str, Any]:
     }
 
 
+def border_excursion_m(out: Path, metrics: dict[str, Any]) -> float:
+    """How far the worst drone's centre went past the arena border while flying (0: never)."""
+    t0 = metrics.get("t0_monotonic_s")
+    try:
+        tracks = read_truth(out / "truth.mcap")
+    except OSError:
+        return math.nan
+    if t0 is None or not tracks:
+        return math.nan
+    arena = SquareArena(float(metrics["arena_m"]))
+    worst = 0.0
+    for tr in tracks.values():
+        flying = tr.rx_t_s >= t0
+        if flying.any():
+            pos = np.stack([tr.north_m[flying], tr.east_m[flying]], axis=-1)
+            worst = max(worst, float(-arena.border_distance_m(pos).min()))
+    return worst
+
+
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """One table row from the runs of one radio and team size."""
     pair_bearing = [b for r in rows for b in r["pair_bearing_rmse_rad"] if math.isfinite(b)]
@@ -94,6 +123,12 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         else math.nan,
         "pair_bearing_rmse_rad_max": float(np.max(pair_bearing)) if pair_bearing else math.nan,
         "flight_time_s_mean": float(np.mean([r["flight_time_s"] for r in rows])),
+        "range_rmse_m": [r["range_rmse_m"] for r in rows],
+        "bearing_rmse_rad": [r["bearing_rmse_rad"] for r in rows],
+        "convergence_time_s": [r["convergence_time_s"] for r in rows],
+        "border_excursion_m": [r["border_excursion_m"] for r in rows],
+        "flight_time_s": [r["flight_time_s"] for r in rows],
+        "collisions": [r["collisions"] for r in rows],
         "setpoint_rate_ratio_min": float(np.nanmin([r["setpoint_rate_ratio_min"] for r in rows])),
         "late_setpoint_share_max": float(np.nanmax([r["late_setpoint_share"] for r in rows])),
         "max_setpoint_gap_s": float(np.nanmax([r["max_setpoint_gap_s"] for r in rows])),
@@ -110,13 +145,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=120.0, help="flight time, s")
     parser.add_argument("--method", help="every daemon's task.method (default: the default)")
     parser.add_argument("--control-hz", type=float, default=10.0, help="the scenario's rate")
+    parser.add_argument("--first-seed", type=int, default=1, help="seeds FIRST..FIRST+N-1")
+    parser.add_argument("--autopilot", default="builtin", choices=["builtin", "ardupilot"])
+    parser.add_argument(
+        "--sitl-binary", type=Path, help="ArduPilot arducopter (--autopilot ardupilot)"
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     runs, table = [], {}
     for radio in args.radios:
         for n in args.drones:
             rows = []
-            for seed in range(1, args.seeds + 1):
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
                 out = args.out / f"{radio}-n{n}-s{seed}"
                 wall_s = fly(out, radio, n, seed, args)
                 try:
@@ -132,13 +172,19 @@ def main(argv: list[str] | None = None) -> int:
                         p.get("bearing_rmse_rad", math.nan) for p in m.get("pairs", [])
                     ],
                     "bearing_rmse_rad": m.get("bearing_rmse_rad", math.nan),
+                    "range_rmse_m": m.get("range_rmse_m", math.nan),
+                    "convergence_time_s": m.get("convergence_time_s", math.nan),
+                    "collisions": len(m.get("collisions", [])),
+                    "border_excursion_m": border_excursion_m(out, m) if "arena_m" in m
+                    else math.nan,
                     **realtime(out, args.control_hz),
                 }  # fmt: skip
                 print(json.dumps(row), file=sys.stderr, flush=True)
                 rows.append(row)
             runs += rows
             table[f"{radio} n={n}"] = summarise(rows)
-    print(json.dumps({"method": args.method or "default", "table": table, "runs": runs}))
+    print(json.dumps({"method": args.method or "default", "autopilot": args.autopilot,
+                      "table": table, "runs": runs}))  # fmt: skip
     print()
     print(
         "| radio, drones | runs | collided | pair bearing RMSE mean / median / max (rad) "
@@ -152,6 +198,16 @@ def main(argv: list[str] | None = None) -> int:
             f"{t['pair_bearing_rmse_rad_median']:.2f} / {t['pair_bearing_rmse_rad_max']:.2f} | "
             f"{t['flight_time_s_mean']:.1f} | {100 * t['late_setpoint_share_max']:.2f} % | "
             f"{t['max_setpoint_gap_s']:.2f} | {1e3 * t['step_s_p99_max']:.1f} |"
+        )
+    print()
+    print(f"| {args.autopilot}: radio, drones, seed | flight time (s) | collisions | worst border "
+          "excursion (m) | range RMSE (m) | bearing RMSE (rad) | convergence (s) |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in runs:
+        print(
+            f"| {r['radio']}, {r['drones']}, {r['seed']} | {r['flight_time_s']:.1f} | "
+            f"{r['collisions']} | {r['border_excursion_m']:.2f} | {r['range_rmse_m']:.2f} | "
+            f"{r['bearing_rmse_rad']:.2f} | {r['convergence_time_s']:.1f} |"
         )
     return 0
 

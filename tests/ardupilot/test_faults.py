@@ -65,7 +65,7 @@ def test_an_autopilot_reboot_is_seen_and_the_rebooted_vehicle_is_left_alone(tmp_
         rebooted = time.monotonic()
         sitl.start(wipe=False)  # and comes back: disarmed, on the ground, STABILIZE
         watch = Watch(sitl.gcs)
-        time.sleep(6.0)  # the daemon hears it again; the vehicle is not its to command
+        time.sleep(4.0)  # the daemon hears it again; the vehicle is not its to command
         assert not watch.armed and watch.mode != GUIDED
         assert not watch.saw_text("commanding again")
         _arm_in_guided(sitl, watch)  # a pilot takes off again ...

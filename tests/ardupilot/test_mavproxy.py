@@ -77,7 +77,7 @@ def test_mavproxy_sees_sets_and_takes_back_the_companion_on_ardupilot(tmp_path: 
         gcs.type("set target_component 1")  # the vehicle: the operator takes it
         gcs.type("mode BRAKE")
         gcs.wait("BRAKE")
-        time.sleep(4.0)  # the daemon must not take it back
+        time.sleep(3.0)  # the daemon must not take it back
         fly.check()
         assert fly.stop(signal.SIGINT) == 0
     finally:

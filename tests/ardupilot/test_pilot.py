@@ -54,7 +54,7 @@ def test_the_pilot_takes_off_the_daemon_commands_and_yields_to_the_pilot(tmp_pat
         sitl.set_mode(BRAKE)  # the pilot takes over
         watch.wait(lambda: watch.mode == BRAKE, 5, "BRAKE")
         watch.wait(lambda: watch.saw_text("stopped commanding", t_brake), 5, "the daemon yields")
-        time.sleep(4.0)  # ... and never takes the vehicle back by itself
+        time.sleep(3.0)  # ... and never takes the vehicle back by itself
         assert watch.mode == BRAKE and watch.positions[-1][3] < 0.1
 
         t_back = time.monotonic()

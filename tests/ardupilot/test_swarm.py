@@ -31,7 +31,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory):
     binary, defaults, _ = find_binary()
     out = tmp_path_factory.mktemp("ardupilot_swarm") / "run"
     scenario = Scenario(
-        drones=3, duration_s=25.0, autopilot="ardupilot", radio="uwb", live="plain",
+        drones=3, duration_s=20.0, autopilot="ardupilot", radio="uwb", live="plain",
         ardupilot={"binary": binary, "defaults": defaults},
     )  # fmt: skip
     stream = io.StringIO()

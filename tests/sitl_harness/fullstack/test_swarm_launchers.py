@@ -1,8 +1,8 @@
 """Launchers: the command lines of real SITLs, and the truth bridge over a real MAVLink link.
 
-ArduPilot and PX4 binaries are not on this machine: their full runs are skipped unless
-SWARMLINK_ARDUPILOT_BIN / SWARMLINK_PX4_BIN name them. The truth bridge that serves them is
-exercised against the built-in vehicle, which speaks MAVLink like ArduPilot.
+Full ArduPilot runs are the ardupilot tier's (tests/ardupilot); PX4's is skipped unless
+SWARMLINK_PX4_BIN names a binary. The truth bridge that serves them is exercised here against
+the built-in vehicle, which speaks MAVLink like ArduPilot.
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import io
 import os
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -53,7 +52,9 @@ def test_ardupilot_command_lines(tmp_path):
     assert "tcp:127.0.0.1:5782" in bridge.argv  # its spare serial port
     assert launcher.ground_connection(slot) == "tcp:127.0.0.1:5783"  # SERIAL2: the ground's
     assert launcher.arena_origin(slot) == {"origin_north_m": 3.6, "origin_east_m": 0.4}
-    assert not launcher.truth_before_daemons  # it boots only once its daemon connects
+    assert "--serial0" in argv and argv[argv.index("--serial0") + 1] == "tcp:0"  # boots alone
+    assert "--boot-speedup" in bridge.argv  # the bridge boots it fast, then publishes truth
+    assert launcher.truth_before_daemons  # the daemons start on a booted vehicle
     with pytest.raises(ParameterError, match="PX4 SITL binary"):
         Px4Launcher(ctx, tmp_path / "px4")
 
@@ -109,28 +110,6 @@ def test_truth_bridge_publishes_a_vehicle_pose(tmp_path):
     # the built-in vehicle already reports the arena frame; the bridge adds its --home offset
     assert (pose.north_m, pose.east_m) == pytest.approx((11.0, 22.0), abs=0.05)
     assert pose.node == "7" and not pose.armed and abs(pose.height_m) < 0.1
-
-
-@pytest.mark.ardupilot
-@pytest.mark.skipif(not os.environ.get("SWARMLINK_ARDUPILOT_BIN"), reason="no ArduPilot SITL")
-def test_ardupilot_swarm_flies(tmp_path):  # pragma: no cover - needs the binary
-    binary = Path(os.environ["SWARMLINK_ARDUPILOT_BIN"])
-    defaults = os.environ.get("SWARMLINK_ARDUPILOT_DEFAULTS")  # e.g. .../copter.parm
-    scenario = Scenario(
-        drones=2, duration_s=20.0, autopilot="ardupilot", live="plain", boot_timeout_s=180.0,
-        ardupilot={"binary": binary, "defaults": Path(defaults) if defaults else None},
-    )  # fmt: skip
-    stream = io.StringIO()
-    start = time.monotonic()
-    result = run_sim(scenario, tmp_path / "run", stream)
-    assert result.exit_code == 0, (result.error, stream.getvalue())
-    assert all(v > 3.0 for v in result.metrics["distance_flown_m"].values())
-    assert time.monotonic() - start < 600
-    # the ground link on SERIAL2: each companion's heartbeat, routed by ArduPilot from SERIAL0
-    from companion.flightlog import read_flightlog
-
-    records = read_flightlog(tmp_path / "run" / "ground.mcap", {"/mavlink/HEARTBEAT"})
-    assert {r.data["sysid"] for r in records if r.data["compid"] == 191} == {1, 2}
 
 
 @pytest.mark.skipif(not os.environ.get("SWARMLINK_PX4_BIN"), reason="no PX4 SITL")
