@@ -1,4 +1,4 @@
-"""How many built-in drones does `swarmlink sim` run in real time on this machine?
+"""How many drones does `swarmlink sim` run in real time on this machine (built-in or ArduPilot)?
 
 Steps the team size up (3, 6, 10, 15, 20, 25, 30, ... by default); each size flies a short
 full-stack run (arena side scaled to keep the default density, no collisions stopping it) and is
@@ -19,7 +19,13 @@ user+system time over the run's wall time, in cores, and per drone relative to t
 (baseline) size of the same run. Prints one JSON object on stdout; progress goes to stderr.
 Ctrl-C or SIGTERM ends the run in progress and the search with it (the JSON says `interrupted`).
 
+With `--autopilot ardupilot` every drone is a stock ArduPilot SITL (`--sitl-binary`, default
+../shared/sitl/arducopter, its copter.parm beside it) with its truth bridge; `cpu_cores_by_kind`
+then splits the CPU into autopilot (arducopter), daemon and harness (air node, truth bridges,
+this process's router and recorder).
+
     .venv/bin/python benchmarks/sim_scale.py [--sizes 3,6,10,15,20,25] [--flight-s 20]
+    .venv/bin/python benchmarks/sim_scale.py --autopilot ardupilot --sizes 3,5,8,10,12
 """
 
 from __future__ import annotations
@@ -93,11 +99,19 @@ def judge(out_dir: Path, nodes: list[str], t0: float, t1: float, sc: Scenario) -
     }
 
 
-def run_size(n: int, flight_s: float, seed: int, work: Path) -> dict:
+def run_size(
+    n: int, flight_s: float, seed: int, work: Path, autopilot: str = "builtin",
+    binary: Path | None = None,
+) -> dict:  # fmt: skip
     """One full-stack run of `n` drones and its verdict."""
     arena = 4.0 * math.sqrt(n / 3.0)
+    extra: dict = {}
+    if autopilot == "ardupilot":
+        assert binary is not None
+        parm = binary.with_name("copter.parm")
+        extra["ardupilot"] = {"binary": binary, "defaults": parm if parm.is_file() else None}
     sc = Scenario(drones=n, arena_m=round(arena, 2), duration_s=flight_s, seed=seed, live="off",
-                  boot_timeout_s=60.0 + 6.0 * n)  # fmt: skip
+                  boot_timeout_s=60.0 + 6.0 * n, autopilot=autopilot, **extra)  # fmt: skip
     out = work / f"n{n}"
     cpu0, wall0 = _children_cpu_s(), time.monotonic()
     result = run_sim(sc, out, io.StringIO())
@@ -114,7 +128,8 @@ def run_size(n: int, flight_s: float, seed: int, work: Path) -> dict:
         "timing_s": m.get("timing_s"),
         "children_cpu_cores": cpu / wall,
         "load_avg_1min_at_end": load_1min,  # other work on the machine shows here
-        "processes": 2 * n + 1,
+        "autopilot": autopilot,
+        "processes": (3 if autopilot == "ardupilot" else 2) * n + 1,
     }
     by_kind: dict[str, float] = {}
     for p in m.get("processes", []):
@@ -145,15 +160,21 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--keep", type=Path, help="keep the runs' outputs here")
     parser.add_argument("--retries", type=int, default=1, help="re-run a failing size this often")
+    parser.add_argument("--autopilot", default="builtin", choices=["builtin", "ardupilot"])
+    parser.add_argument(
+        "--sitl-binary", type=Path,
+        default=Path(__file__).resolve().parents[2] / "shared" / "sitl" / "arducopter",
+    )  # fmt: skip
     args = parser.parse_args()
     sizes = [int(v) for v in args.sizes.split(",")]
     rows = []
     with tempfile.TemporaryDirectory(prefix="sim_scale_") as tmp:
         work = args.keep or Path(tmp)
         for n in sizes:
-            print(f"sim_scale: {n} drones ({2 * n + 1} processes)...", file=sys.stderr, flush=True)
+            print(f"sim_scale: {n} {args.autopilot} drones...", file=sys.stderr, flush=True)
             for attempt in range(1 + args.retries):
-                row = run_size(n, args.flight_s, args.seed + attempt, work / f"try{attempt}")
+                row = run_size(n, args.flight_s, args.seed + attempt, work / f"try{attempt}",
+                               args.autopilot, args.sitl_binary)  # fmt: skip
                 row["attempt"] = attempt
                 rows.append(row)
                 if row["ended_by"] == "interrupted":  # Ctrl-C / SIGTERM: stop, report what ran
@@ -188,7 +209,8 @@ def main() -> int:
                 "max_realtime_drones": max(
                     (n for n in passing if all(f > n for f in failed)), default=0
                 ),
-                "target_drones": 25,
+                "target_drones": 25 if args.autopilot == "builtin" else None,
+                "autopilot": args.autopilot,
                 "cpu_cores_per_drone": per_drone,
                 "idle_machine_estimate_drones": (
                     int((os.cpu_count() or 1) * 0.9 / per_drone) if per_drone else None
