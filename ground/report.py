@@ -141,8 +141,8 @@ def flight_arrays(
 ) -> FlightArrays:
     """Truth and estimates on one grid; ReportError when fewer than two vehicles have both a
     position and a yaw over a common span."""
-    tracks = data.local if data.local else data.global_
-    nodes = sorted(s for s, tr in tracks.items() if len(tr.t_s) >= 2 and len(data.yaw[s][0]) >= 2)
+    tracks = _tracks(data)
+    nodes = sorted(tracks)
     if len(nodes) < 2:
         raise ReportError(
             f"the record has positions and yaw of {len(nodes)} vehicle(s); two or more are needed "
@@ -180,6 +180,25 @@ def flight_arrays(
         est[:, i, j, 1] = rng * np.sin(brg)
         valid[:, i, j] = ok
     return FlightArrays(nodes, t, pos, yaw, est, valid)
+
+
+def _tracks(data: FlightData) -> dict[int, _Track]:
+    """Each vehicle's positions, in one frame where the vehicles allow it: LOCAL_POSITION_NED
+    when every vehicle reports it (a shared local frame, as a simulated swarm's), else
+    GLOBAL_POSITION_INT when every vehicle reports it, else each its own (a swarm that mixes
+    autopilots: local frames taken to sit at the first global fix)."""
+
+    def usable(s: int, tr: _Track) -> bool:
+        return len(tr.t_s) >= 2 and len(data.yaw[s][0]) >= 2
+
+    local = {s: tr for s, tr in data.local.items() if usable(s, tr)}
+    global_ = {s: tr for s, tr in data.global_.items() if usable(s, tr)}
+    every = set(local) | set(global_)
+    if set(local) == every:
+        return local
+    if set(global_) == every:
+        return global_
+    return {**global_, **local}
 
 
 def default_arena(pos_ne_m: NDArray[np.float64]) -> SquareArena:

@@ -116,3 +116,91 @@ def test_a_record_without_two_positioned_vehicles_is_refused(tmp_path):
     (tmp_path / "junk.mcap").write_bytes(b"this is not an mcap file at all")
     with pytest.raises(ReportError, match="not an MCAP"):
         write_report(tmp_path / "junk.mcap", tmp_path / "out")
+
+
+EARTH_M = 6_378_137.0  #: metres per radian of latitude, near enough for a test's 1 % tolerance
+LAT0, LON0 = 52.0, 4.0
+
+
+def _local(ms: int, north_m: float, east_m: float):
+    return lambda mav: mav.local_position_ned_encode(ms, north_m, east_m, -1.0, 0, 0, 0)
+
+
+def _global(ms: int, north_m: float, east_m: float):
+    lat = LAT0 + math.degrees(north_m / EARTH_M)
+    lon = LON0 + math.degrees(east_m / (EARTH_M * math.cos(math.radians(LAT0))))
+    return lambda mav: mav.global_position_int_encode(
+        ms, round(lat * 1e7), round(lon * 1e7), 0, 1000, 0, 0, 0, 0
+    )
+
+
+def _level(ms: int):
+    return lambda mav: mav.attitude_encode(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def _record_frames(path, t, pos, frames: dict[int, str]) -> None:
+    """Vehicles 1.. at `pos` (north, east of LAT0/LON0) reported as `frames[s]`: "local"
+    (LOCAL_POSITION_NED), "global" (GLOBAL_POSITION_INT) or "both"; yaw 0. Before anything, a
+    global fix of 0, 0 (what an autopilot sends before its GPS has one: to be skipped)."""
+    with GroundRecorder(path) as rec:
+        rec.message(
+            _parsed(2, 1, lambda m: m.global_position_int_encode(0, 0, 0, 0, 0, 0, 0, 0, 0)),
+            "test",
+            t[0],
+        )
+        for k, tk in enumerate(t):
+            for s, frame in frames.items():
+                ms, (n, e) = int(tk * 1000), pos[k, s - 1]
+                if frame in ("local", "both"):
+                    rec.message(_parsed(s, 1, _local(ms, n, e)), "test", tk)
+                if frame in ("global", "both"):
+                    rec.message(_parsed(s, 1, _global(ms, n, e)), "test", tk)
+                rec.message(_parsed(s, 1, _level(ms)), "test", tk)
+
+
+def _passing(steps: int = 101) -> tuple[np.ndarray, np.ndarray]:
+    """1 flies north from (0, 0) along east = 0, 2 south along east = 0.8 (closest: 0.8 m at
+    4 s), 3 east along north = 5 into 1 (contact about 5 s in; 2 m from 2 at least); 1 m/s."""
+    t = np.arange(steps) / RATE_HZ
+    pos = np.zeros((steps, 3, 2))
+    pos[:, 0, 0] = t
+    pos[:, 1] = np.stack([8.0 - t, np.full(steps, 0.8)], -1)
+    pos[:, 2] = np.stack([np.full(steps, 5.0), t - 5.0], -1)
+    return t, pos
+
+
+def test_a_pass_at_0_8_m_is_one_near_miss_and_a_contact_one_collision(tmp_path):
+    t, pos = _passing()
+    _record_frames(tmp_path / "g.mcap", t, pos, {1: "local", 2: "local", 3: "local"})
+    got = write_report(tmp_path / "g.mcap", tmp_path / "out", diameter_m=0.5, with_plots=False)
+    # 1 and 3 meet (one collision); 1 and 2 pass 0.8 m apart: within 2 diameters, not touching
+    assert [c["nodes"] for c in got["collisions"]] == [[1, 3]]
+    miss = {"pair": [0, 1], "nodes": [1, 2], "t_s": pytest.approx(4.0),
+            "distance_m": pytest.approx(0.8)}  # fmt: skip
+    assert got["near_misses"] == [miss]
+    assert got["flight_time_per_collision_s"] == pytest.approx(10.0)  # 10 s flown, 1 collision
+
+
+@pytest.mark.parametrize(
+    "frames",
+    [{1: "global", 2: "global", 3: "global"}, {1: "both", 2: "local", 3: "global"}],
+    ids=["global-only", "mixed"],
+)
+def test_global_positions_alone_or_mixed_with_local_ones_keep_every_vehicle(tmp_path, frames):
+    t, pos = _passing()
+    _record_frames(tmp_path / "g.mcap", t, pos, frames)
+    arrays = flight_arrays(load_flight(tmp_path / "g.mcap"), RATE_HZ)
+    assert arrays.nodes == [1, 2, 3]
+    # about the first real fix (1 at 0, 0: where the local frame is), the 0, 0 fix skipped
+    assert np.allclose(arrays.pos_ne_m, pos, rtol=1e-2, atol=0.02)
+
+
+def test_records_that_do_not_overlap_in_time_are_refused(tmp_path):
+    t = np.arange(20) / RATE_HZ
+    with GroundRecorder(tmp_path / "g.mcap") as rec:
+        for k, tk in enumerate(t):
+            s, ms = (1 if k < 10 else 2), int(tk * 1000)  # 1 for the first second, 2 the next
+            rec.message(_parsed(s, 1, _local(ms, 0.0, float(s))), "test", tk)
+            rec.message(_parsed(s, 1, _level(ms)), "test", tk)
+    with pytest.raises(ReportError, match="do not overlap in time"):
+        write_report(tmp_path / "g.mcap", tmp_path / "out", with_plots=False)
