@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 
 from companion.stats import DaemonStats, EventSink
 from radio_drivers.base import Frame, RadioDriver
@@ -35,8 +35,10 @@ class RadioLink:
         stats: DaemonStats,
         event: EventSink,
         send_timeout_s: float = SEND_TIMEOUT_S,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
     ) -> None:
         self._factory = factory
+        self._sleep = sleep  #: the back-off's wait (a test passes one that only records it)
         self.spec = spec
         self._stats = stats
         self._event = event
@@ -107,15 +109,17 @@ class RadioLink:
     async def _reopen(self, attempt: int) -> int:
         """Open a new driver, retrying with back-off until one opens; the attempts made."""
         while True:
-            await asyncio.sleep(BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)])
+            await self._sleep(BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)])
             attempt += 1
+            radio = self._factory()
             try:
-                radio = self._factory()
-                self.radio = radio
                 await radio.open()
             except RadioError as exc:
                 self._event("radio_error", f"reopen failed: {exc}")
+                with contextlib.suppress(RadioError):  # what it acquired before failing
+                    await radio.close()
                 continue
+            self.radio = radio  # only a driver that opened: close() closes what is in use
             self._stats.radio_restarts += 1
             self.ok.set()
             self._event("radio_up", f"{self.spec} (restart {attempt})")
