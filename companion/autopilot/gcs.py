@@ -194,13 +194,14 @@ class GcsComponent:
         elif kind == "PARAM_REQUEST_READ":
             names = self.params.names()
             name = _param_id(msg.param_id)
-            if msg.param_index >= 0:
+            if msg.param_index >= 0:  # by index (a name is then ignored, as MAVLink says)
                 name = names[msg.param_index] if msg.param_index < len(names) else ""
             if name in names:
                 self._param_value(name)
             else:
+                asked = name if msg.param_index < 0 else f"#{msg.param_index}"
                 self.status_text(
-                    now_s, mavlink2.MAV_SEVERITY_WARNING, f"no parameter {name}", reply=True
+                    now_s, mavlink2.MAV_SEVERITY_WARNING, f"no parameter {asked}", reply=True
                 )
         elif kind == "PARAM_SET":
             self._param_set(msg, now_s)

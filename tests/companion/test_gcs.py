@@ -26,6 +26,7 @@ from companion.operator import (
     MAV_CMD_HANDBACK,
     MAV_CMD_PAUSE,
     MAV_CMD_RESUME,
+    PARAMS,
 )
 from radio_drivers.memory import MemoryMedium
 from tests.companion.test_daemon import Procs, _config, _topics, procs  # noqa: F401 - the fixture
@@ -51,6 +52,7 @@ class Gcs:
         self.acks: list[tuple[int, int]] = []
         self.named: dict[str, float] = {}
         self.param_values: list[tuple[str, float]] = []
+        self.param_indexes: list[tuple[str, int, int]] = []  # (name, index, count)
         self.vehicle_mode = ""
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -82,6 +84,7 @@ class Gcs:
                     self.named[msg.name] = msg.value
                 elif kind == "PARAM_VALUE":
                     self.param_values.append((msg.param_id, msg.param_value))
+                    self.param_indexes.append((msg.param_id, msg.param_index, msg.param_count))
 
     @property
     def params(self) -> dict[str, float]:
@@ -171,16 +174,28 @@ async def test_a_ground_station_sees_sets_and_commands_the_companion(
         assert gcs.params["SWL_AVOID"] == 1.0
         # what is in force: the default method's hypotheses (the config leaves them unset)
         assert gcs.params["SWL_HYPOTHESES"] == daemon.brain.params.hypotheses
-        gcs.conn.param_fetch_one("SWL_D_SAFE")
+        gcs.conn.param_fetch_one("SWL_D_SAFE")  # by name: pymavlink sends index -1
         await _until(lambda: ("SWL_D_SAFE", pytest.approx(0.25)) in gcs.param_values, "read", run)
+        # by index: the second parameter, with its index; one that is not there is named
+        gcs.conn.mav.param_request_read_send(*COMPANION, b"", 1)
+        second = (PARAMS[1].name, 1, len(PARAMS))
+        await _until(lambda: second in gcs.param_indexes, "the parameter at index 1", run)
+        gcs.conn.mav.param_request_read_send(*COMPANION, b"", 7)
+        await _until(lambda: any("SWL: no parameter #7" in t for _, t in gcs.texts), "#7", run)
+        # to every component (0): a list is answered in full, a set is not the companion's
+        gcs.conn.mav.param_set_send(1, 0, b"SWL_SPEED", 0.3, M.MAV_PARAM_TYPE_REAL32)
+        n_values = len(gcs.param_values)
+        gcs.conn.mav.param_request_list_send(1, 0)
+        listed = lambda: {n for n, _ in gcs.param_values[n_values:]}  # noqa: E731
+        await _until(lambda: listed() == {p.name for p in PARAMS}, "the list to component 0", run)
+        assert ("SWL_SPEED", pytest.approx(0.5)) in gcs.param_values[n_values:]
+        assert daemon.cfg.task.nominal_speed_mps == pytest.approx(0.5)
 
-        t_set = daemon.clock()
         gcs.conn.param_set_send("SWL_SPEED", 0.8)
         await _until(lambda: gcs.params["SWL_SPEED"] == pytest.approx(0.8), "the new value", run)
         assert daemon.cfg.task.nominal_speed_mps == pytest.approx(0.8)
-        await asyncio.sleep(3.0)  # the daemon flies the new nominal speed
-        fast = _speeds(_topics_now(daemon), t_set + 1.0)
-        assert fast and sum(abs(v - 0.8) < 0.02 for v in fast) >= 0.6 * len(fast), fast
+        flown = daemon.stats.setpoints
+        await _until(lambda: daemon.stats.setpoints > flown + 10, "commands at 0.8 m/s", run)
 
         n_values = len(gcs.param_values)
         gcs.conn.param_set_send("SWL_SPEED", 50.0)  # out of range: refused, current echoed
@@ -238,6 +253,14 @@ async def test_a_ground_station_sees_sets_and_commands_the_companion(
         "param_set"
     )
     set_events = [e for e in events if e["kind"] == "param_set"]
+    # the nominal speed in force from the set on: every command the task rule kept flies it
+    t_set = set_events[0]["t_s"]
+    t_paused = next(
+        e["t_s"] for e in events if e["kind"] == "commanding_stopped" and e["t_s"] > t_set
+    )
+    kept = [c for c in _topics(tmp_path / "flight-1.mcap", "/command")
+            if c["rule"] == "NONE" and t_set < c["t_s"] < t_paused]  # fmt: skip
+    assert len(kept) >= 5 and all(abs(v - 0.8) < 0.02 for v in _speeds(kept, t_set)), kept
     assert set_events[0]["detail"]["name"] == "SWL_SPEED" and set_events[0]["detail"]["new"] == 0.8
     assert set_events[0]["detail"]["source"] == "255/190"
     refused = [e["detail"]["name"] for e in events if e["kind"] == "param_refused"]
@@ -254,11 +277,6 @@ async def test_a_ground_station_sees_sets_and_commands_the_companion(
 def _last_companion_status(gcs: Gcs) -> int | None:
     hbs = [h for h in gcs.heartbeats if h[1] == 191]
     return hbs[-1][3] if hbs else None
-
-
-def _topics_now(daemon: Daemon) -> list[dict]:
-    daemon.flightlog.flush(daemon.clock())
-    return _topics(Path(daemon.log_path), "/command")
 
 
 async def test_a_pilots_takeoff_is_never_overridden(
