@@ -4,14 +4,13 @@ The vehicle routes between its ports as ArduPilot does, so MAVProxy hears the co
 (component 191) through it. Driven through its console on a pipe, as an operator would type:
 `set target_component 191` selects the companion (MAVProxy shows texts and heartbeats only of the
 selected component), `param fetch/show/set` use its parameter module, `long MAV_CMD_USER_1`
-its command module, `mode LOITER` (back on component 1) the vehicle's mode. Checked on MAVProxy's
-own output and on the daemon's flight log.
+its command module. Checked on MAVProxy's own output and on the daemon's flight log; how the
+daemon flies what a GCS sets (speed, pause, the pilot's mode) is tests/companion/test_gcs.py's.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import shutil
 import signal
@@ -73,10 +72,12 @@ class MavProxy:
                 self.proc.stdin.close()
 
 
-def test_mavproxy_sees_sets_and_overrides_the_companion(
+def test_mavproxy_sees_sets_and_commands_the_companion(
     tmp_path: Path,
     procs: Procs,  # noqa: F811
 ) -> None:
+    # what only MAVProxy adds to tests/companion/test_gcs.py (which checks the flying): that a
+    # stock GCS finds the routed companion, and that its own param and command modules work
     port, gcs_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     procs.vehicle(port, 1, "2,2", "--gcs", f"udpin:127.0.0.1:{gcs_port}")
     cfg_path = write_config(_config(tmp_path, port), tmp_path / "drone.toml")
@@ -100,42 +101,21 @@ def test_mavproxy_sees_sets_and_overrides_the_companion(
         gcs.wait("SWL: SWL_SPEED 0.5 -> 0.8")  # the companion's STATUSTEXT
         gcs.type("param set SWL_SPEED 50")
         gcs.wait("Failed to set SWL_SPEED to 50")  # refused: the current value came back
-        time.sleep(3.0)  # the daemon flies the new nominal speed
         gcs.type("long MAV_CMD_USER_1")
         gcs.wait("USER_1: ACCEPTED")
         gcs.wait("SWL: stopped commanding: paused")
         gcs.type("long MAV_CMD_USER_2")
         gcs.wait("USER_2: ACCEPTED")
         gcs.wait("SWL: commanding again")
-        time.sleep(1.0)
-        gcs.type("set target_component 1")  # the vehicle: the pilot takes it
-        gcs.type("mode LOITER")
-        gcs.wait("DO_SET_MODE: ACCEPTED")
-        time.sleep(3.0)  # the daemon must not take it back
-        gcs.type("status HEARTBEAT")
-        time.sleep(1.0)
         os.kill(daemon.pid, signal.SIGINT)
         daemon.wait(timeout=30)
     finally:
         gcs.close()
-    out = gcs.text()
-    assert "SWL: commanding" in out and "Received 6 parameters" in out
-    assert out.rfind("Mode LOITER") > out.rfind("Mode GUIDED")
-
-    log_path = tmp_path / "flight-1.mcap"
-    events = _topics(log_path, "/event")
-    t_set = next(e["t_s"] for e in events if e["kind"] == "param_set")
-    t_left = next(
-        e["t_s"] for e in events
-        if e["kind"] == "commanding_stopped" and e["message"] == "not_guided"
-    )  # fmt: skip
-    cmds = _topics(log_path, "/command")
-    fast = [math.hypot(c["vn_mps"], c["ve_mps"]) for c in cmds if t_set + 1.0 < c["t_s"]]
-    assert fast and sum(abs(v - 0.8) < 0.02 for v in fast) >= 0.6 * len(fast), fast
-    after = [c for c in cmds if c["t_s"] > t_left]
-    assert not after, after[:3]  # stopped in the same step, never resumed in LOITER
-    states = _topics(log_path, "/own_state")
-    assert all(s["mode"] == "LOITER" for s in states if s["t_s"] > t_left + 0.5)
-    assert [e["detail"]["name"] for e in events if e["kind"] == "param_refused"][:1] == [
-        "SWL_SPEED"
-    ]
+    events = _topics(tmp_path / "flight-1.mcap", "/event")
+    set_by = [(e["detail"]["name"], e["detail"]["new"], e["detail"]["source"])
+              for e in events if e["kind"] == "param_set"]  # fmt: skip
+    assert set_by == [("SWL_SPEED", 0.8, "255/230")]  # MAVProxy's own system and component
+    refused = [e["detail"]["name"] for e in events if e["kind"] == "param_refused"]
+    assert refused and set(refused) == {"SWL_SPEED"}  # MAVProxy retries a set that failed
+    stopped = [e["message"] for e in events if e["kind"] == "commanding_stopped"]
+    assert stopped[:1] == ["paused"]
