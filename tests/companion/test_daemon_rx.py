@@ -93,7 +93,16 @@ def test_keyed_daemon_rejects_bad_frames_and_stops_on_sigterm(tmp_path, procs: P
         for i in range(FLOOD):  # a flood of forgeries: counted, not one record each
             pub.put(bad.encode(_msg(5, seq0 + 1000 + i)), attachment=meta)
         expected["auth"] += FLOOD
-        time.sleep(1.0)
+
+        def taken() -> bool:  # the daemon's own (flushed) log shows it took all that was sent
+            heard = read_flightlog(log_path, {"/reception"})
+            fives = sum(r.data["sender_id"] == 5 for r in heard)
+            return fives == 20 and reject_counts(log_path, "reason") == expected
+
+        deadline = time.monotonic() + 60.0  # a loaded machine takes longer, never less
+        while not taken():
+            assert time.monotonic() < deadline, (reject_counts(log_path, "reason"), expected)
+            time.sleep(0.1)
         daemon.send_signal(signal.SIGTERM)
         assert daemon.wait(timeout=30) == 0, procs.output[daemon.pid].lines[-20:]
     finally:
