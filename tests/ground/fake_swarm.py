@@ -7,8 +7,9 @@
 Each system flies a circle of radius 1 m about its own centre in one shared local frame
 (LOCAL_POSITION_NED, ATTITUDE yaw = direction of travel), reports a battery, heartbeats as an
 ArduPilot copter in GUIDED, armed; its companion heartbeats (ACTIVE; STANDBY when paused) and
-sends, `--estimate-hz` times a second per neighbour, the true range and bearing plus a bias
-(0.2 m, 5 deg) as NAMED_VALUE_FLOAT R/B/RSD/BSD, stamped (`time_boot_ms`) with CLOCK_MONOTONIC
+sends, `--estimate-hz` times a second per neighbour (on a fixed schedule), the true range and
+bearing at the middle of the interval until its next estimate plus a bias (0.2 m, 5 deg) as
+NAMED_VALUE_FLOAT R/B/RSD/BSD, stamped (`time_boot_ms`) with CLOCK_MONOTONIC
 in ms, so a process on the same host can tell an estimate's age. It answers COMMAND_LONG to 191
 (pause/resume ACCEPTED, others UNSUPPORTED) and PARAM_SET/PARAM_REQUEST_LIST for SWL_SPEED
 (0..2 m/s; outside: refused, the current value echoed) and SWL_AVOID; an unknown name gets a
@@ -85,16 +86,20 @@ def main() -> int:
             mav.attitude_send(int(t * 1000), 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
             as_(s, 191)
             mav.heartbeat_send(18, 8, 0, 0, 3 if paused[s] else 4)
-            if t >= next_est[s]:
-                next_est[s] = t + 1.0 / args.estimate_hz
+            if t >= next_est[s] - 0.5 * period:  # on schedule, whatever the wake-up jitter
+                next_est[s] += 1.0 / args.estimate_hz
                 stamp = int(time.monotonic() * 1000) % 2**32
+                # the truth at the middle of the time this estimate stands for (until the next):
+                # what a receiver that holds it sees is then the bias, not the bias plus a lag
+                mid_t = t + 0.5 / args.estimate_hz
+                sn, se, syaw, _, _ = truth(s, mid_t)
                 for n in live:
                     if n == s:
                         continue
-                    nn, ne, _, _, _ = truth(n, t)
-                    dn, de = nn - north, ne - east
-                    x = math.cos(yaw) * dn + math.sin(yaw) * de
-                    y = -math.sin(yaw) * dn + math.cos(yaw) * de
+                    nn, ne, _, _, _ = truth(n, mid_t)
+                    dn, de = nn - sn, ne - se
+                    x = math.cos(syaw) * dn + math.sin(syaw) * de
+                    y = -math.sin(syaw) * dn + math.cos(syaw) * de
                     r = math.hypot(x, y) + RANGE_BIAS_M
                     b = math.degrees(math.atan2(y, x)) + BEARING_BIAS_DEG
                     for name, value in ((f"R{n}", r), (f"B{n}", b), (f"RSD{n}", 0.3),

@@ -21,7 +21,7 @@ from ground.app import Ground
 from ground.endpoints import parse_endpoint
 from ground.errors import EndpointError
 from ground.record import GroundRecorder
-from ground.report import write_report
+from ground.report import load_flight, write_report
 from ground.table import render
 from sitl_harness.fullstack.processes import supervised_popen
 from tests.conftest import free_port, wait_until
@@ -141,18 +141,24 @@ def test_discovers_shows_records_and_survives_garbage_and_a_vehicle_that_disappe
     # nothing lost from the record: every message the view took is in it
     assert sum(n for t, n in topics.items() if t.startswith("/mavlink/")) >= taken
 
-    report = write_report(record, tmp_path / "report", with_plots=True)
+    # the fake's schedule: 10 estimates a second of each neighbour, none skipped
+    flight = load_flight(record)
+    for pair, rows in flight.estimates.items():
+        span_s = rows[-1][0] - rows[0][0]
+        if pair[0] != 3 and pair[1] != 3:  # (3 fell silent after 3 s)
+            assert len(rows) == pytest.approx(10.0 * span_s + 1, abs=3), (pair, len(rows), span_s)
+    # on a grid finer than the estimates, each is sampled over all of the time it is held
+    report = write_report(record, tmp_path / "report", rate_hz=50.0, with_plots=True)
     sim_keys = {"flight_time_s", "collided", "collisions", "coverage", "left_arena", "density",
                 "pairs", "range_rmse_m", "bearing_rmse_rad", "convergence_time_s"}  # fmt: skip
     saved = json.loads((tmp_path / "report" / "report.json").read_text())
     assert sim_keys <= set(saved) and saved["nodes"] == [1, 2, 3]
     assert (tmp_path / "report" / "tracks.png").stat().st_size > 1000
-    # estimates at 10 Hz, held on a 10 Hz grid: the error is the fake's bias, give or take
-    # what the pair moves in 0.1 s (the bearing's spread: 0.154-0.159 rad seen in 1 of 4 runs
-    # on an idle machine against the 0.087 bias; not chased this stop, see the closing note)
-    assert report["range_rmse_m"] == pytest.approx(RANGE_BIAS_M, abs=0.08)
-    pair = next(q for q in report["pairs"] if (q["rx_node"], q["tx_node"]) == (1, 2))
-    assert pair["bearing_rmse_rad"] == pytest.approx(math.radians(BEARING_BIAS_DEG), abs=0.085)
+    # each estimate is the truth at the middle of the 0.1 s it is held for, plus the bias: the
+    # error is the bias, give or take what the pair moves in 0.05 s and the network's delay
+    assert report["range_rmse_m"] == pytest.approx(RANGE_BIAS_M, abs=0.03)
+    for q in report["pairs"]:
+        assert q["bearing_rmse_rad"] == pytest.approx(math.radians(BEARING_BIAS_DEG), abs=0.03)
 
 
 def test_pause_resume_and_parameters_on_one_or_all_companions():
