@@ -3,7 +3,17 @@
 import numpy as np
 import pytest
 
-from sitl_harness.batch.pcrb import information_recursion, information_step, run_bounds
+from companion.core.models import ProcessModel
+from companion.core.state import N_STATE, PSI_I, VX_I, X, Y
+from sitl_harness.batch.pcrb import (
+    cell_models,
+    information_recursion,
+    information_step,
+    pair_bound_m,
+    position_errors_m,
+    run_bounds,
+    true_process,
+)
 from sitl_harness.batch.simulator import Cell, SimParams, simulate
 from sitl_harness.channel import ChannelParams
 
@@ -37,6 +47,92 @@ def test_scalar_random_walk_reaches_the_riccati_steady_state():
     assert J2[0, 0] == pytest.approx(1 / (1 / J[0, 0] + q), rel=1e-12)
 
 
+class _Linear:
+    """A measurement or process model that is linear: fixed rows `H` (or F = I), noise `var`."""
+
+    def __init__(self, var, rows=()) -> None:
+        self.noise_var = np.asarray(var, dtype=float)
+        self._H = np.zeros((len(rows), N_STATE))
+        for r, col in enumerate(rows):
+            self._H[r, col] = 1.0
+
+    def jacobian(self, x, dt_s=None):
+        x = np.asarray(x)
+        if dt_s is not None:  # the process: F = I on every tick
+            return np.broadcast_to(np.eye(N_STATE), (*x.shape[:-1], N_STATE, N_STATE))
+        return np.broadcast_to(self._H, (*x.shape[:-1], *self._H.shape))
+
+
+class _Models:
+    def __init__(self, own, uwb) -> None:
+        self.own, self.uwb = own, uwb
+
+
+def test_pair_bound_takes_one_predict_and_one_update_per_message_and_holds_between():
+    # F = I and a "range" that measures x and y directly (variance r): per axis the scalar
+    # recursion J <- 1 / (1 / J + q) + 1 / r, once per message (every P ticks), from the prior
+    # J0 = 1 / 5^2, the bound sqrt(2 / J) held on the ticks between messages
+    P, T, q, r = 3, 20, 0.04, 0.09
+    own = _Linear(np.full(8, 0.2**2), rows=range(2, N_STATE))  # every state but x, y
+    uwb = _Linear([r, r], rows=(X, Y))
+    process = _Linear(np.r_[q, q, np.full(N_STATE - 2, 1e-6)])
+    ticks = np.arange(T)
+    sends = ticks % P == 1
+    bound = pair_bound_m(np.zeros((T, N_STATE)), sends, 0.1, "uwb", _Models(own, uwb),
+                         process=process)  # fmt: skip
+    J, want = 1 / 5.0**2, []
+    for k in ticks:
+        if k > 0 and sends[k]:
+            J = 1 / (1 / J + q) + 1 / r
+        want.append(np.sqrt(2 / J))
+    assert bound == pytest.approx(np.array(want), rel=1e-9)
+    assert len(set(np.round(bound, 12))) == 1 + sends[1:].sum()  # changes on messages only
+
+
+def test_true_process_is_the_truths_change_over_one_message():
+    P, T, a, w = 4, 41, 0.01, 0.3
+    x = np.zeros((T, N_STATE))
+    x[:, VX_I] = a * np.arange(T)  # one velocity ramps: a * P per message
+    x[:, PSI_I] = np.angle(np.exp(1j * w * np.arange(T)))  # a yaw that turns (and wraps)
+    proc = true_process(x, P)
+    # RMS over the four velocity states (one moves) and the two yaws (one turns)
+    assert proc.sigma_qv == pytest.approx(a * P / 2, rel=1e-9)
+    assert proc.sigma_qpsi == pytest.approx(w * P / np.sqrt(2), rel=1e-9)
+    assert (proc.sigma_qp, proc.sigma_qz) == (1e-4, 1e-4)
+    still = true_process(np.zeros((T, N_STATE)), P)
+    assert (still.sigma_qv, still.sigma_qpsi) == (1e-3, 1e-3)  # the floor: no zero noise
+    assert true_process(x[:P], P) == ProcessModel(1e-4, 1e-3, 1e-3, 1e-4)  # too short a run
+
+
+def test_position_errors_are_the_distance_between_estimate_and_truth():
+    pos = np.zeros((3, 2, 2))
+    pos[:, 1] = [3.0, 4.0]  # 5 m apart
+    run = {"pos_ne_m": pos, "pairs": [{"rx": 0, "tx": 1, "range_err_m": [0.5, 0.0, np.nan],
+                                       "bearing_err_rad": [0.0, 0.2, 0.0]}]}  # fmt: skip
+    err = position_errors_m(run, 0, 1)
+    assert err[:2] == pytest.approx([0.5, 2 * 5.0 * np.sin(0.1)], rel=1e-12)  # chord of 0.2 rad
+    assert np.isnan(err[2])
+
+
+def test_cell_models_carry_the_cells_true_noises_or_none_where_no_bound_applies():
+    sim = SimParams(sigma_v_mps=0.3, sigma_psi_rad=0.1, sigma_z_m=0.4)
+    ch = ChannelParams(pn_dbm=-60.0, gamma=2.5, rssi_noise_db=3.0, uwb_noise_m=0.05)
+    m = cell_models(Cell(4.0, 0.1, 2, sim=sim, channel=ch))
+    assert (m.own.sigma_v_mps, m.own.sigma_psi_rad, m.own.sigma_z_m) == (0.3, 0.1, 0.4)
+    assert (m.rssi.pn_dbm, m.rssi.gamma, m.rssi.sigma_dbm, m.uwb.sigma_m) == (-60, 2.5, 3, 0.05)
+    for bad in (
+        ChannelParams(measure="both"),
+        ChannelParams(rssi_noise_db=0.0),
+        ChannelParams(measure="uwb", uwb_noise_m=0.0),
+    ):
+        assert cell_models(Cell(4.0, 0.1, 2, channel=bad)) is None, bad
+    assert cell_models(Cell(4.0, 0.1, 2, sim=SimParams(sigma_v_mps=0.0))) is None
+
+
+#: the bound's RMS per pair of the cell below (the paper's models along these seeds' truths)
+BOUND_M = {"uwb": 0.307, "rssi": 0.740}
+
+
 @pytest.mark.parametrize("measure", ["uwb", "rssi"])
 def test_bound_is_below_every_filters_error(measure):
     # 2 MAVs of 0.1 m in a 4 m arena (the paper's config 4, no collisions to cut runs short),
@@ -56,7 +152,8 @@ def test_bound_is_below_every_filters_error(measure):
     for pair in errs:
         rmse = np.sqrt(np.mean(np.concatenate(errs[pair]) ** 2))
         bound = np.sqrt(np.mean(np.concatenate(bounds[pair]) ** 2))
-        assert 0 < bound < rmse, (pair, bound, rmse)
+        assert bound == pytest.approx(BOUND_M[measure], rel=0.05), (pair, bound)
+        assert bound < rmse, (pair, bound, rmse)
 
 
 SMALL_CAMPAIGN = """
