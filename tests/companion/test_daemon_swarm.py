@@ -103,6 +103,10 @@ async def test_two_daemons_estimate_each_other(tmp_path: Path, procs: Procs):  #
         assert len(late) > 12
         # UWB range (0.1 m noise) + RSSI: ~0.2 m on a quiet machine; a loaded one adds delay
         assert float(np.median(late)) < 0.8, (me, late)
+        # what its measurements taught it: from the prior's 25 m^2 to well under 1 m^2 (a
+        # filter that ignored them only predicts: its variance grows)
+        var_xy = [e["variance"][0] + e["variance"][1] for e in est]
+        assert var_xy[0] > 20.0 and float(np.median(var_xy[-25:])) < 1.0, (me, var_xy[-25:])
         rec = [r.data for r in read_flightlog(logs[me], {"/reception"})]
         assert all(r["rssi_dbm"] is not None and r["range_m"] is not None for r in rec)
         # the shutdown: drone 1 lands, drone 2 is handed back in ArduPilot's position hold

@@ -58,8 +58,10 @@ def test_avoidance_lasts_much_longer_in_a_roomy_configuration():
     assert sum(m["rule_counts"]["M2"] for m in with_av) > 0  # the cones did the work
     for m in with_av:
         assert len(m["pairs"]) == 2 and all(p["samples"] > 0 for p in m["pairs"])
-        assert 0 < m["range_rmse_m"] < 3.0 and m["coverage"] > ft_no / 100
+        # the paper's RSSI filter: 0.6-1.0 m here; guessing 2 m without measuring gives 1.2-1.6
+        assert 0 < m["range_rmse_m"] < 1.1 and m["coverage"] > ft_no / 100
     assert np.mean([m["coverage"] for m in with_av]) > 2 * np.mean([m["coverage"] for m in without])
+    assert np.mean([m["range_rmse_m"] for m in with_av]) < 0.95
 
 
 def test_messages_delay_loss_and_heading():
