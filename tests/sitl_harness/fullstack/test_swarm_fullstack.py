@@ -190,7 +190,10 @@ def test_outputs_exist_and_parse(three_drones):
 #: holds one for up to 3 s, and a held range goes stale as the drones move (0.5 m/s each):
 #: measured 0.21 vs 0.09 m (45 s flight), 0.24 vs 0.09 m (30 s). Counted only while fresh
 #: (`--rate-hz 50 --max-age-s 0.1`) the same record gave 0.098 vs 0.093 m and 0.488 vs 0.484 rad.
-GROUND_HELD_RANGE_TOL_M = 0.3
+#: The run's own range RMSE is checked too: what the UWB filters (0.1 m noise) give, not what a
+#: report that agrees with a filter ignoring its measurements would.
+GROUND_HELD_RANGE_TOL_M = 0.2
+RUN_RANGE_RMSE_M = 0.2
 GROUND_HELD_BEARING_TOL_RAD = 0.25
 GROUND_FRESH_RANGE_TOL_M = 0.05
 GROUND_FRESH_BEARING_TOL_RAD = 0.1
@@ -250,6 +253,7 @@ def test_ground_report_of_the_run_matches_its_metrics(three_drones, tmp_path):
     # it heard the whole flight (its grid spans take-off to landing: more than the sim's record,
     # which starts once every drone is airborne); flight_time_s cannot say so when a run collided
     assert (held["samples"] - 1) / held["rate_hz"] >= metrics["recorded_s"] - 1.0
+    assert metrics["range_rmse_m"] < RUN_RANGE_RMSE_M
     for report, range_tol, bearing_tol in (
         (held, GROUND_HELD_RANGE_TOL_M, GROUND_HELD_BEARING_TOL_RAD),
         (fresh, GROUND_FRESH_RANGE_TOL_M, GROUND_FRESH_BEARING_TOL_RAD),
