@@ -141,15 +141,19 @@ def nlink_inputs(draw: st.DrawFn) -> bytes:
 @FUZZ
 @given(st.lists(nlink_inputs(), min_size=1, max_size=4), st.data())
 def test_nlink_parser_raises_only_its_typed_error_and_the_stream_never(inputs, data):
-    decoder = NLinkDecoder()
+    whole, split = NLinkDecoder(), NLinkDecoder()
+    got_whole, got_split = [], []
     for buf in inputs:
         try:
             nlink.parse_frame(buf)
         except NLinkFormatError:
             pass
+        got_whole += whole.feed(buf)
         cut = data.draw(st.integers(0, len(buf)))
-        decoder.feed(buf[:cut])
-        decoder.feed(buf[cut:])
+        got_split += split.feed(buf[:cut]) + split.feed(buf[cut:])
+    # where the wire cuts a buffer changes nothing: the same frames as fed whole (repr: NaN)
+    assert [repr(f) for f in got_split] == [repr(f) for f in got_whole]
+    assert split.stats == whole.stats
 
 
 @FUZZ

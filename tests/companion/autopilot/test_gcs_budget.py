@@ -6,8 +6,6 @@ so 120 s of traffic take no time. Bytes/s at 0, 3 and 10 neighbours are printed 
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from companion.autopilot.codec import MavlinkCodec, mavlink2
@@ -22,11 +20,15 @@ class CountingLink:
         self.mav = self.codec.mav
         self.bytes = 0
         self.kinds: dict[str, int] = {}
+        self.texts: list[str] = []
 
     def send_message(self, msg) -> int:
         n = len(self.codec.pack(msg))
         self.bytes += n
         self.kinds[msg.get_type()] = self.kinds.get(msg.get_type(), 0) + 1
+        if msg.get_type() == "STATUSTEXT":
+            text = msg.text
+            self.texts.append(text.decode() if isinstance(text, bytes) else text)
         return n
 
 
@@ -73,8 +75,9 @@ def test_status_texts_are_rate_limited_and_the_dropped_ones_said() -> None:
     gcs = GcsComponent(link, NoParams(), {})
     sent = [gcs.status_text(0.0, 6, f"text {i}") for i in range(8)]
     assert sent == [True] * 5 + [False] * 3 and gcs.texts_dropped == 3
-    assert gcs.status_text(2.0, 6, "later")  # one more per 2 s
-    assert gcs.texts_dropped == 0 and not math.isnan(gcs.bytes_sent)
+    assert gcs.status_text(2.0, 6, "later")  # one more per 2 s, saying what was dropped
+    assert gcs.texts_dropped == 0
+    assert link.texts == [f"SWL: text {i}" for i in range(5)] + ["SWL: later (+3 not shown)"]
 
 
 def test_a_reply_to_the_ground_station_is_never_dropped_by_the_text_limit() -> None:
