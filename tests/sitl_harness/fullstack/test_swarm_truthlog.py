@@ -89,10 +89,15 @@ def test_attach_records_from_zenoh(tmp_path, tcp_port):
                 pub.put(_circle_pose("3", 0.1 * k).encode())
                 k += 1
                 time.sleep(0.02)
-            pub_session.declare_publisher(truth_key("t1", "4")).put(b"garbage")
-            time.sleep(0.2)
+            good = rec.count
+            bad = pub_session.declare_publisher(truth_key("t1", "4"))
+            while rec.bad_payloads == 0 and time.monotonic() < deadline:
+                bad.put(b"garbage")  # counted, not recorded, nothing raised on zenoh's thread
+                time.sleep(0.02)
+            assert rec.bad_payloads >= 1 and rec.count == good
         assert rec.count >= 20
-        assert len(read_truth(tmp_path / "truth.mcap")["3"].t_s) == rec.count
+        tracks = read_truth(tmp_path / "truth.mcap")
+        assert sorted(tracks) == ["3"] and len(tracks["3"].t_s) == rec.count
     finally:
         pub_session.close()
         router.close()
