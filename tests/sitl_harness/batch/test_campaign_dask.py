@@ -4,6 +4,7 @@ mid-campaign and the campaign resumed by another executor)."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -141,15 +142,33 @@ def _wait_rows(out: Path, n: int, proc: subprocess.Popen, log: Path, timeout_s: 
         time.sleep(0.05)
 
 
+_KEYS = """
+import json, sys
+from sitl_harness.batch.campaign_file import load_campaign
+from sitl_harness.batch.cluster import batch_key, split_batches
+campaign = load_campaign(sys.argv[1])
+print(json.dumps([[batch_key("abc", b) for b in split_batches(t, target_s=0.2)]
+                  for t in campaign.tasks]))
+"""
+
+
 def test_batches_cover_each_cell_once_with_stable_keys():
     campaign = load_campaign(TINY)
+    keys = []
     for task in campaign.tasks:
         batches = split_batches(task, target_s=0.2)
         assert sum((b.runs for b in batches), ()) == task.runs
         assert sum((b.seeds for b in batches), ()) == task.seeds
-        keys = [batch_key("abc", b) for b in batches]
-        assert len(set(keys)) == len(keys) and keys == [batch_key("abc", b) for b in batches]
+        keys.append([batch_key("abc", b) for b in batches])
+        assert len(set(keys[-1])) == len(keys[-1])
     assert len(split_batches(campaign.tasks[0], target_s=100.0)) == 1
+    # stable: another process, with other string hashes, names every batch the same
+    seed = "2" if os.environ.get("PYTHONHASHSEED") == "1" else "1"
+    other = subprocess.run(
+        [sys.executable, "-c", _KEYS, str(TINY)], cwd=ROOT, capture_output=True, text=True,
+        env={**os.environ, "PYTHONHASHSEED": seed}, check=True,
+    )  # fmt: skip
+    assert json.loads(other.stdout) == keys
 
 
 def test_local_cluster_results_equal_a_local_run_row_for_row(tmp_path):

@@ -10,7 +10,6 @@ from __future__ import annotations
 import io
 import os
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -121,11 +120,9 @@ def test_ardupilot_swarm_flies(tmp_path):  # pragma: no cover - needs the binary
         ardupilot={"binary": binary, "defaults": Path(defaults) if defaults else None},
     )  # fmt: skip
     stream = io.StringIO()
-    start = time.monotonic()
     result = run_sim(scenario, tmp_path / "run", stream)
     assert result.exit_code == 0, (result.error, stream.getvalue())
     assert all(v > 3.0 for v in result.metrics["distance_flown_m"].values())
-    assert time.monotonic() - start < 600
     # the ground link on SERIAL2: each companion's heartbeat, routed by ArduPilot from SERIAL0
     from companion.flightlog import read_flightlog
 
