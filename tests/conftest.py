@@ -5,6 +5,9 @@ true, fail with `what` (and `detail()`, e.g. a daemon's stats) after `timeout_s`
 `alive()` on every poll so a test waiting on a process or task learns at once that it died
 (`alive` raises, or returns False) instead of waiting for the timeout. Both return the monotonic
 time at which the condition held.
+
+The hardware-in-the-loop options (tests/hil) are registered here, at the suite's root: pytest
+reads options only from the conftest files it loads before parsing the command line.
 """
 
 from __future__ import annotations
@@ -18,6 +21,24 @@ from typing import Any
 import pytest
 
 POLL_S = 0.02
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("hil", "hardware in the loop (swarmlink radios)")
+    group.addoption(
+        "--ble-transport",
+        action="append",
+        default=[],
+        metavar="TRANSPORT",
+        help="bumble transport of a BLE adapter (usb:0, hci-socket:0, ...); give two for exchange",
+    )
+    group.addoption(
+        "--uwb-port",
+        action="append",
+        default=[],
+        metavar="PORT[,BAUD]",
+        help="serial port of a LinkTrack module in DR mode; give two for exchange",
+    )
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:

@@ -55,7 +55,10 @@ def test_orca_velocities_equal_rvo2s(n, spread, overlap):
     # precision. Where they do not (crowds, overlaps: the 3-D program) RVO2's float32 projections
     # are ill-conditioned now and then: its answer moves by up to 4 mm/s when the positions move
     # by 3e-7 m (ours by 1e-6 mm/s), so there the typical case must agree and none by > 1 cm/s.
-    pyrvo = pytest.importorskip("pyrvo")  # x86_64 wheels only
+    pyrvo = pytest.importorskip(
+        "pyrvo", reason="pyrvo (RVO2's bindings: x86_64 wheels only) is not installed, so ORCA "
+        "is not compared with RVO2 here",
+    )  # fmt: skip
     params = OrcaParams(time_horizon_s=2.0, time_step_s=0.1, max_speed_mps=2.0)
     rng = np.random.default_rng(100 + n)
     err_2d, err_3d = [], []
