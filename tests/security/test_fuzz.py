@@ -1,4 +1,4 @@
-"""Fuzz in the suite (hypothesis, a smaller number than benchmarks/fuzz_protocol.py).
+"""Fuzz in the suite (hypothesis, a smaller number than the tool scripts/fuzz_protocol.py).
 
 Whatever bytes arrive: the message decoder raises only MessageDecodeError (with a known reason),
 the NLink frame parser only NLinkFormatError, the NLink stream decoder nothing, and the key file
@@ -7,6 +7,11 @@ the key (an insider's) so the checks after the tag are reached.
 """
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -173,3 +178,15 @@ def test_valid_frames_from_the_corpus_still_parse():
     nf = nlink.build_frame(nlink.NodeFrame3(1, (nlink.NodeRange(2, 3.5, -80, -79),)))
     assert nlink.parse_frame(nf).nodes[0].range_m == pytest.approx(3.5)
     assert len(NLinkDecoder().feed(nf)) == 1
+
+
+def test_the_fuzzing_tool_runs_clean_on_a_small_budget():
+    """scripts/fuzz_protocol.py (the long fuzz, run by hand): the tool itself works."""
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run(
+        [sys.executable, str(root / "scripts" / "fuzz_protocol.py"), "--inputs", "3000"],
+        cwd=root, capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    report = json.loads(done.stdout)
+    assert report["inputs"] == 3000 and report["crashes"] == 0, report
+    assert set(report["targets"]) == {"message", "nlink_frame", "nlink_stream"}

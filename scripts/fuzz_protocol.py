@@ -17,7 +17,7 @@ A crash is any other exception; the first few are reported with their input in h
 Prints one JSON object:
 `inputs`, `crashes`, `inputs_per_s`, plus per-target counts.
 
-Usage: `.venv/bin/python benchmarks/fuzz_protocol.py [--inputs 1000000] [--seed 1]`.
+Usage: `.venv/bin/python scripts/fuzz_protocol.py [--inputs 1000000] [--seed 1]`.
 Progress goes to stderr.
 """
 
