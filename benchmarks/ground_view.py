@@ -1,7 +1,7 @@
 """Benchmark of `swarmlink ground` with 20 simulated drones; prints one JSON object on stdout.
 
 - `cpu_percent_one_core`: the ground tool's CPU (this process: user + system) while it takes
-  everything 20 drones and their companions send (tests/ground/fake_swarm.py in its own
+  everything 20 drones and their companions send (tests/support/fake_swarm.py in its own
   process: per drone HEARTBEAT x2, SYS_STATUS, LOCAL_POSITION_NED, ATTITUDE at 10 Hz and, from
   each companion, 19 neighbours' estimates at 1 Hz as 4 NAMED_VALUE_FLOAT each: ~3,500
   messages/s), redraws the table every second and records everything to MCAP;
@@ -77,7 +77,7 @@ def watch(drones: int, seconds: float, measure_params: bool) -> dict:
     port = free_udp_port()
     systems = ",".join(str(i) for i in range(1, drones + 1))
     fake = supervised_popen(
-        [sys.executable, "-m", "tests.ground.fake_swarm", "--port", str(port),
+        [sys.executable, "-m", "tests.support.fake_swarm", "--port", str(port),
          "--systems", systems],
         cwd=REPO, stdout=subprocess.PIPE, text=True,
     )  # fmt: skip

@@ -27,7 +27,7 @@ from companion.config import (
 )
 from companion.core.sanity import SanityLimits, message_problem
 from companion.core.types import NeighbourMessage
-from tests.config_strategies import tables
+from tests.support.config_strategies import tables
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "configs" / "companion.example.toml"

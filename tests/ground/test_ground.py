@@ -1,5 +1,5 @@
 """`swarmlink ground` against real MAVLink over UDP: a process plays three vehicles with their
-companions (tests/ground/fake_swarm.py); the ground discovers them, shows them, records them,
+companions (tests/support/fake_swarm.py); the ground discovers them, shows them, records them,
 steers them, and survives bad input."""
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from ground.report import load_flight, write_report
 from ground.table import render
 from sitl_harness.fullstack.processes import supervised_popen
 from tests.conftest import free_port, wait_until
-from tests.ground.fake_swarm import BEARING_BIAS_DEG, RANGE_BIAS_M
+from tests.support.fake_swarm import BEARING_BIAS_DEG, RANGE_BIAS_M
 
 ROOT = Path(__file__).resolve().parents[2]
 UDP = socket.SOCK_DGRAM
@@ -34,7 +34,7 @@ UDP = socket.SOCK_DGRAM
 @contextlib.contextmanager
 def fake_swarm(port: int, *extra: str) -> Iterator[subprocess.Popen[str]]:
     proc = supervised_popen(
-        [sys.executable, "-m", "tests.ground.fake_swarm", "--port", str(port), *extra],
+        [sys.executable, "-m", "tests.support.fake_swarm", "--port", str(port), *extra],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         text=True,

@@ -17,7 +17,7 @@ from radio_drivers.ble import (  # noqa: E402
     manufacturer_payload,
 )
 from radio_drivers.errors import PayloadTooLargeError, RadioLinkError, RadioSpecError  # noqa: E402
-from tests.radio_drivers.ble_air import VirtualAir  # noqa: E402
+from tests.support.ble_air import VirtualAir  # noqa: E402
 
 WAIT_S = 20.0  # generous: the machine is shared
 

@@ -19,7 +19,7 @@ from companion.daemon import Daemon  # noqa: E402
 from radio_drivers.ble import BleDriver  # noqa: E402
 from tests.companion.test_daemon import Procs, procs  # noqa: E402, F401 - the fixture
 from tests.conftest import free_port  # noqa: E402
-from tests.radio_drivers.ble_air import VirtualAir  # noqa: E402
+from tests.support.ble_air import VirtualAir  # noqa: E402
 
 HOMES = {1: "1,1", 2: "4,1", 3: "1,4"}
 

@@ -21,7 +21,7 @@ from radio_drivers.nlink import (  # noqa: E402
 )
 from radio_drivers.registry import open_radio  # noqa: E402
 from radio_drivers.uwb_linktrack import LinkTrackDriver  # noqa: E402
-from tests.radio_drivers.linktrack_emulator import LinkTrackEmulator  # noqa: E402
+from tests.support.linktrack_emulator import LinkTrackEmulator  # noqa: E402
 
 WAIT_S = 20.0
 OWN_ID = 7

@@ -27,9 +27,9 @@ from companion.errors import ConfigError
 from companion.flightlog import read_flightlog
 from sitl_harness.vehicle import VehicleServer
 from swarmlink.cli import main as swarmlink_main
-from tests.companion.autopilot.vehicle_process import running_vehicle
 from tests.conftest import free_port, until
 from tests.faults.mavlink_faults import running_vehicle as vehicle_in_loop
+from tests.support.vehicle_process import running_vehicle
 
 KEY = bytes.fromhex("5f0c" * 16)
 OTHER_KEY = bytes.fromhex("9a1b" * 16)

@@ -41,10 +41,10 @@ LOSS = 0.2
 
 
 class NodeProcess:
-    """A `tests.radio_drivers.zenoh_node` child whose JSON lines are read by a thread."""
+    """A `tests.support.zenoh_node` child whose JSON lines are read by a thread."""
 
     def __init__(self, spec: str, peers: str) -> None:
-        argv = [sys.executable, "-m", "tests.radio_drivers.zenoh_node", "--spec", spec]
+        argv = [sys.executable, "-m", "tests.support.zenoh_node", "--spec", spec]
         argv += ["--peers", peers, "--count", str(COUNT), "--rate-hz", "500", "--idle-s", "4"]
         self.proc = supervised_popen(
             argv,

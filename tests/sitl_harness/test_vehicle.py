@@ -19,8 +19,8 @@ from companion.autopilot.errors import LinkLostError
 from companion.autopilot.mavlink import MavlinkAutopilot
 from sitl_harness.fullstack.processes import supervised_popen
 from swarmlink.cli import main as swarmlink_main
-from tests.companion.autopilot.vehicle_process import ROOT, running_vehicle
 from tests.conftest import free_port, until
+from tests.support.vehicle_process import ROOT, running_vehicle
 
 UDP = socket.SOCK_DGRAM
 

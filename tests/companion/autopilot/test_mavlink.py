@@ -22,8 +22,8 @@ import pytest
 from companion.autopilot import open_autopilot
 from companion.autopilot.errors import AutopilotTimeout, CommandRejected, LinkLostError
 from companion.autopilot.mavlink import MavlinkAutopilot
-from tests.companion.autopilot.vehicle_process import running_vehicle
 from tests.conftest import free_port
+from tests.support.vehicle_process import running_vehicle
 
 
 async def _until(condition, timeout_s: float, what: str) -> None:

@@ -10,9 +10,9 @@ import pytest
 
 from companion.autopilot import open_autopilot
 from companion.autopilot.errors import LinkLostError
-from tests.companion.autopilot.vehicle_process import running_vehicle
 from tests.conftest import free_port
 from tests.conftest import until as _until
+from tests.support.vehicle_process import running_vehicle
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from companion import configfile
 from sitl_harness.batch.campaign_file import CampaignFile, load_campaign
 from sitl_harness.errors import CampaignConfigError
-from tests.config_strategies import tables
+from tests.support.config_strategies import tables
 
 ROOT = Path(__file__).resolve().parents[3]
 CAMPAIGNS = ROOT / "configs" / "campaigns"

@@ -31,7 +31,7 @@ from sitl_harness.fullstack.scenario import (
     parse_scenario,
     scenario_to_toml,
 )
-from tests.config_strategies import tables
+from tests.support.config_strategies import tables
 
 SCENARIOS = Path(__file__).resolve().parents[3] / "configs" / "scenarios"
 

@@ -1,7 +1,7 @@
 """Test helper, run as a process: MAVLink systems playing vehicle (component 1) and companion
 (component 191) as swarmlink's daemon does (ground/companion_link.py), over real UDP.
 
-    python -m tests.ground.fake_swarm --port P [--systems 1,2,3] [--rate-hz 10]
+    python -m tests.support.fake_swarm --port P [--systems 1,2,3] [--rate-hz 10]
         [--estimate-hz 1] [--silent-after-s SYS:T] [--duration-s T]
 
 Each system flies a circle of radius 1 m about its own centre in one shared local frame

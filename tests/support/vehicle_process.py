@@ -16,7 +16,7 @@ from pathlib import Path
 
 from sitl_harness.fullstack.processes import supervised_popen
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclass
