@@ -149,11 +149,8 @@ def flight_arrays(
 ) -> FlightArrays:
     """Truth and estimates on one grid while every vehicle flies (`airborne_m`, 0: always);
     ReportError when fewer than two vehicles have both a position and a yaw over a common span."""
-    # GLOBAL_POSITION_INT is the one frame independent autopilots share (each one's local frame
-    # has its own origin); a vehicle without a fix keeps its LOCAL_POSITION_NED (mocap)
-    tracks = dict(data.local)
-    tracks.update((s, tr) for s, tr in data.global_.items() if len(tr.t_s) >= 2)
-    nodes = sorted(s for s, tr in tracks.items() if len(tr.t_s) >= 2 and len(data.yaw[s][0]) >= 2)
+    tracks = _tracks(data)
+    nodes = sorted(tracks)
     if len(nodes) < 2:
         raise ReportError(
             f"the record has positions and yaw of {len(nodes)} vehicle(s); two or more are needed "
@@ -200,6 +197,26 @@ def flight_arrays(
         est[:, i, j, 1] = rng * np.sin(brg)
         valid[:, i, j] = ok
     return FlightArrays(nodes, t, pos, yaw, est, valid)
+
+
+def _tracks(data: FlightData) -> dict[int, _Track]:
+    """Each vehicle's positions, in one frame where the vehicles allow it: GLOBAL_POSITION_INT
+    when every vehicle reports it (the one frame independent autopilots share: each one's
+    LOCAL_POSITION_NED has its own origin), else LOCAL_POSITION_NED when every vehicle reports
+    it (a shared local frame: mocap, a simulated swarm), else each its own, GPS first (a swarm
+    that mixes autopilots: local frames taken to sit at the first global fix)."""
+
+    def usable(s: int, tr: _Track) -> bool:
+        return len(tr.t_s) >= 2 and len(data.yaw[s][0]) >= 2
+
+    local = {s: tr for s, tr in data.local.items() if usable(s, tr)}
+    global_ = {s: tr for s, tr in data.global_.items() if usable(s, tr)}
+    every = set(local) | set(global_)
+    if set(global_) == every:
+        return global_
+    if set(local) == every:
+        return local
+    return {**local, **global_}
 
 
 def default_arena(pos_ne_m: NDArray[np.float64]) -> SquareArena:

@@ -1,4 +1,4 @@
-"""Fuzz in the suite (hypothesis, a smaller number than benchmarks/fuzz_protocol.py).
+"""Fuzz in the suite (hypothesis, a smaller number than the tool scripts/fuzz_protocol.py).
 
 Whatever bytes arrive: the message decoder raises only MessageDecodeError (with a known reason),
 the NLink frame parser only NLinkFormatError, the NLink stream decoder nothing, and the key file
@@ -7,6 +7,11 @@ the key (an insider's) so the checks after the tag are reached.
 """
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -141,15 +146,19 @@ def nlink_inputs(draw: st.DrawFn) -> bytes:
 @FUZZ
 @given(st.lists(nlink_inputs(), min_size=1, max_size=4), st.data())
 def test_nlink_parser_raises_only_its_typed_error_and_the_stream_never(inputs, data):
-    decoder = NLinkDecoder()
+    whole, split = NLinkDecoder(), NLinkDecoder()
+    got_whole, got_split = [], []
     for buf in inputs:
         try:
             nlink.parse_frame(buf)
         except NLinkFormatError:
             pass
+        got_whole += whole.feed(buf)
         cut = data.draw(st.integers(0, len(buf)))
-        decoder.feed(buf[:cut])
-        decoder.feed(buf[cut:])
+        got_split += split.feed(buf[:cut]) + split.feed(buf[cut:])
+    # where the wire cuts a buffer changes nothing: the same frames as fed whole (repr: NaN)
+    assert [repr(f) for f in got_split] == [repr(f) for f in got_whole]
+    assert split.stats == whole.stats
 
 
 @FUZZ
@@ -169,3 +178,15 @@ def test_valid_frames_from_the_corpus_still_parse():
     nf = nlink.build_frame(nlink.NodeFrame3(1, (nlink.NodeRange(2, 3.5, -80, -79),)))
     assert nlink.parse_frame(nf).nodes[0].range_m == pytest.approx(3.5)
     assert len(NLinkDecoder().feed(nf)) == 1
+
+
+def test_the_fuzzing_tool_runs_clean_on_a_small_budget():
+    """scripts/fuzz_protocol.py (the long fuzz, run by hand): the tool itself works."""
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run(
+        [sys.executable, str(root / "scripts" / "fuzz_protocol.py"), "--inputs", "3000"],
+        cwd=root, capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    report = json.loads(done.stdout)
+    assert report["inputs"] == 3000 and report["crashes"] == 0, report
+    assert set(report["targets"]) == {"message", "nlink_frame", "nlink_stream"}
