@@ -1,11 +1,12 @@
-# The two commands: `make demo` (set up, then run the main job) and `make test` (set up, then lint
-# and run every test). Both create .venv on a fresh machine and install the project into it.
+# The two commands: `make demo` (set up, then run the main job) and `make test` (set up, lint,
+# build the docs strictly, then run every test). Both create .venv on a fresh machine and install
+# the project into it. `make docs` writes the results pages and builds the site into out/site.
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup test demo lint format clean
+.PHONY: setup test demo docs lint format clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,11 +30,18 @@ format: setup
 
 test: setup
 	$(VENV)/bin/ruff check .
+	$(PY) scripts/results_pages.py --check  # the results pages match their stored outputs
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet  # a broken link fails
 	$(VENV)/bin/swarmlink fly --warm-up  # compile the numba kernels once, not in each daemon test
 	$(PY) -m pytest
 
 demo: setup
 	$(VENV)/bin/swarmlink sim --out out/sim --foxglove
+
+docs: setup
+	$(PY) scripts/results_pages.py
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+	@echo "open out/site/index.html"
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
