@@ -12,7 +12,8 @@ autopilot link (pymavlink backend; the MAVSDK backend has no GCS side):
 - parameters (`PARAMS`): applied live by validating a new configuration (the same range checks
   as the config file, cross-field ones too), logged as `param_set` / `param_refused` events,
   optionally written back to the config file;
-- commands: MAV_CMD_USER_1 pause, USER_2 resume, USER_3 hand back, USER_4 land (`COMMANDS`).
+- commands: MAV_CMD_USER_1 pause, USER_2 resume, USER_3 hand back, USER_4 land (their ids and
+  the parameters' names are the schema's, `companion.mavlink_schema`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from companion.autopilot.gcs import Estimate, GcsComponent
 from companion.config import CompanionConfig
 from companion.core.brain import NeighbourDiagnostics
 from companion.core.state import X, Y
+from companion.mavlink_schema import COMMANDS
+from companion.mavlink_schema import PARAMS as PARAM_DOCS
 
 log = logging.getLogger(__name__)
 
@@ -39,16 +42,10 @@ SEV = mavlink2  # MAV_SEVERITY_* live there
 TICK_S = 0.25  #: how often estimates and status are refreshed
 REJECT_TEXT_EVERY = 10  #: a STATUSTEXT each time the refused-message count grows by this
 
-MAV_CMD_PAUSE = mavlink2.MAV_CMD_USER_1  #: 31010 stop commanding (the vehicle holds in guided)
-MAV_CMD_RESUME = mavlink2.MAV_CMD_USER_2  #: 31011 command again (when guided, armed, airborne)
-MAV_CMD_HANDBACK = mavlink2.MAV_CMD_USER_3  #: 31012 position hold (LOITER / Hold), paused
-MAV_CMD_LAND = mavlink2.MAV_CMD_USER_4  #: 31013 land where it is, paused
-COMMANDS = {
-    MAV_CMD_PAUSE: "pause",
-    MAV_CMD_RESUME: "resume",
-    MAV_CMD_HANDBACK: "handback",
-    MAV_CMD_LAND: "land",
-}
+MAV_CMD_PAUSE = COMMANDS["pause"]  #: MAV_CMD_USER_1: stop commanding (holds in guided)
+MAV_CMD_RESUME = COMMANDS["resume"]  #: MAV_CMD_USER_2: command again (guided, armed, airborne)
+MAV_CMD_HANDBACK = COMMANDS["handback"]  #: MAV_CMD_USER_3: position hold (LOITER / Hold), paused
+MAV_CMD_LAND = COMMANDS["land"]  #: MAV_CMD_USER_4: land where it is, paused
 
 _SHUTDOWN = ("land", "hold", "handback")
 
@@ -88,14 +85,16 @@ class Param:
         return n
 
 
-PARAMS: tuple[Param, ...] = (
-    Param("SWL_AVOID", "task", "avoidance", "bool", "collision avoidance on (1) / off (0)"),
-    Param("SWL_SPEED", "task", "nominal_speed_mps", "float", "nominal speed, m/s"),
-    Param("SWL_D_SAFE", "task", "safe_distance_m", "float", "d_safe of the wall rule M1, m"),
-    Param("SWL_MAX_SPEED", "safety", "max_speed_mps", "float", "setpoint speed clamp, m/s"),
-    Param("SWL_SHUTDOWN", "safety", "shutdown_action", "shutdown", "0 land, 1 hold, 2 handback"),
-    Param("SWL_HYPOTHESES", "ekf", "hypotheses", "int", "EKFs per neighbour (1 = the paper)"),
-)
+#: each GCS parameter of the schema -> (config section, field, encoding)
+_BINDINGS = {
+    "SWL_AVOID": ("task", "avoidance", "bool"),
+    "SWL_SPEED": ("task", "nominal_speed_mps", "float"),
+    "SWL_D_SAFE": ("task", "safe_distance_m", "float"),
+    "SWL_MAX_SPEED": ("safety", "max_speed_mps", "float"),
+    "SWL_SHUTDOWN": ("safety", "shutdown_action", "shutdown"),
+    "SWL_HYPOTHESES": ("ekf", "hypotheses", "int"),
+}
+PARAMS: tuple[Param, ...] = tuple(Param(n, *_BINDINGS[n], doc) for n, doc in PARAM_DOCS.items())
 
 
 class DaemonParams:

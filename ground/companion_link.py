@@ -1,7 +1,8 @@
-"""What a swarmlink companion says on MAVLink and what the ground may ask of it: one schema.
+"""The ground's reading of what a swarmlink companion says on MAVLink, and what it may ask of it.
 
-The companion daemon is component 191 (`MAV_COMP_ID_ONBOARD_COMPUTER`) of its vehicle's system
-(companion/autopilot/gcs.py and companion/operator.py on the companion side). The ground reads:
+The schema itself (component, text prefix, estimate names, commands, parameters) is
+`companion.mavlink_schema`, which the companion's side (companion/autopilot/gcs.py,
+companion/operator.py) imports too. The ground reads:
 
 - HEARTBEAT from component 191, type `MAV_TYPE_ONBOARD_CONTROLLER`: `system_status` STANDBY
   (not commanding), ACTIVE (commanding), CRITICAL (own state stale, autopilot link or radio
@@ -29,11 +30,17 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-COMPANION_COMPONENT = 191  #: MAV_COMP_ID_ONBOARD_COMPUTER
+from companion.mavlink_schema import (  # noqa: F401 - the schema, re-exported for the ground
+    COMMANDS,
+    COMPANION_COMPONENT,
+    ESTIMATE_VALUES,
+    MAV_TYPE_ONBOARD_CONTROLLER,
+    PARAMS,
+    TEXT_PREFIX,
+)
+
 AUTOPILOT_COMPONENT = 1  #: MAV_COMP_ID_AUTOPILOT1
-MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_TYPE_GCS = 6
-TEXT_PREFIX = "SWL: "
 
 #: HEARTBEAT system_status -> what the companion is doing
 COMPANION_STATES = {
@@ -48,21 +55,8 @@ COMPANION_STATES = {
     8: "terminating",
 }
 
-#: ground command name -> MAV_CMD id the companion handles
-COMMANDS = {"pause": 31010, "resume": 31011, "handback": 31012, "land": 31013}
-
-#: the companion's GCS parameters (names as a GCS's parameter editor shows them)
-PARAMS = {
-    "SWL_AVOID": "collision avoidance on (1) / off (0)",
-    "SWL_SPEED": "nominal speed, m/s",
-    "SWL_D_SAFE": "d_safe of the wall rule M1, m",
-    "SWL_MAX_SPEED": "setpoint speed clamp, m/s",
-    "SWL_SHUTDOWN": "shutdown action: 0 land, 1 hold, 2 handback",
-    "SWL_HYPOTHESES": "EKFs per neighbour (1 = the paper)",
-}
-
-_ESTIMATE_NAME = re.compile(r"^(R|B|RSD|BSD)(\d{1,3})$")
-_FIELD = {"R": "range_m", "B": "bearing_rad", "RSD": "range_sd_m", "BSD": "bearing_sd_rad"}
+_PREFIXES = "|".join(sorted(ESTIMATE_VALUES, key=len, reverse=True))  # RSD before R
+_ESTIMATE_NAME = re.compile(rf"^({_PREFIXES})(\d{{1,3}})$")
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,7 +78,8 @@ def _estimate_name(name: str | bytes) -> tuple[int, str, bool] | None:
     m = _ESTIMATE_NAME.match(name.rstrip("\x00").strip())
     if m is None:
         return None
-    return int(m[2]), _FIELD[m[1]], m[1] in ("B", "BSD")
+    field, degrees = ESTIMATE_VALUES[m[1]]
+    return int(m[2]), field, degrees
 
 
 def decode_estimate(name: str | bytes, value: float, time_boot_ms: int) -> EstimateValue | None:

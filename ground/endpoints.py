@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import os
-import re
 import socket
 import threading
 import time
@@ -28,7 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from ground.errors import EndpointError
+from companion.autopilot import connection
+from companion.autopilot.errors import EndpointError
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +38,6 @@ BACKOFF_S = (0.5, 1.0, 2.0, 5.0)  #: waits between attempts to (re)open an endpo
 DEFAULT_BAUD = 57_600
 UDP_RCVBUF_BYTES = 4 << 20  #: asked of the kernel (it may cap it at net.core.rmem_max)
 
-_HOST_PORT = re.compile(r"^(?P<host>[^:]*):(?P<port>\d{1,5})$")
-
 
 @dataclass(frozen=True, slots=True)
 class Endpoint:
@@ -47,7 +45,7 @@ class Endpoint:
 
     spec: str
     url: str  #: pymavlink connection string
-    kind: str  #: "udpin", "udpout", "tcp", "tcpin" or "serial"
+    kind: str  #: the pymavlink scheme of `url`: "udpin", "udpout", "tcp", "tcpin" or "serial"
     baud: int = DEFAULT_BAUD
 
     @property
@@ -56,67 +54,14 @@ class Endpoint:
         return self.kind in ("udpin", "tcpin")
 
 
-def _host_port(spec: str, rest: str, default_host: str) -> tuple[str, int]:
-    m = _HOST_PORT.match(rest)
-    if m is None:
-        raise EndpointError(f"endpoint {spec!r}: expected HOST:PORT after the scheme, got {rest!r}")
-    port = int(m["port"])
-    if not 0 < port < 65536:
-        raise EndpointError(f"endpoint {spec!r}: port {port} is not in 1..65535")
-    return m["host"] or default_host, port
-
-
 def parse_endpoint(spec: str) -> Endpoint:
-    """The Endpoint `spec` names (pymavlink or MAVSDK spelling); EndpointError if none."""
-    text = spec.strip()
-    if "://" in text:
-        scheme, rest = text.split("://", 1)
-    elif text.startswith("/") or re.match(r"^COM\d+", text, re.IGNORECASE):
-        scheme, rest = "serial", text  # pymavlink: "/dev/ttyUSB0" or "/dev/ttyUSB0,57600"
-    elif ":" in text:
-        scheme, rest = text.split(":", 1)
-    else:
-        raise EndpointError(
-            f"endpoint {spec!r}: give a scheme, e.g. udpin:0.0.0.0:14550, tcp:HOST:PORT, "
-            "udpout://HOST:PORT or serial:///dev/ttyUSB0:57600"
-        )
-    scheme = scheme.lower()
-    if scheme in ("udpin", "udp"):
-        host, port = _host_port(spec, rest, "0.0.0.0")
-        return Endpoint(spec, f"udpin:{host}:{port}", "udpin")
-    if scheme == "udpout":
-        host, port = _host_port(spec, rest, "127.0.0.1")
-        return Endpoint(spec, f"udpout:{host}:{port}", "udpout")
-    if scheme in ("tcp", "tcpout"):
-        host, port = _host_port(spec, rest, "127.0.0.1")
-        return Endpoint(spec, f"tcp:{host}:{port}", "tcp")
-    if scheme == "tcpin":
-        host, port = _host_port(spec, rest, "0.0.0.0")
-        return Endpoint(spec, f"tcpin:{host}:{port}", "tcpin")
-    if scheme == "serial":
-        device, baud = _serial(spec, rest)
-        return Endpoint(spec, device, "serial", baud)
-    raise EndpointError(
-        f"endpoint {spec!r}: unknown scheme {scheme!r}; known: udpin, udpout, tcp, tcpin, serial "
-        "(pymavlink or MAVSDK spelling)"
-    )
-
-
-def _serial(spec: str, rest: str) -> tuple[str, int]:
-    device, baud_text = rest, ""
-    if "," in rest:  # pymavlink: /dev/ttyUSB0,57600
-        device, _, baud_text = rest.rpartition(",")
-    elif ":" in rest:  # MAVSDK: /dev/ttyUSB0:57600
-        device, _, baud_text = rest.rpartition(":")
-    if not device.startswith("/") and not re.match(r"^COM\d+$", device, re.IGNORECASE):
-        raise EndpointError(f"endpoint {spec!r}: {device!r} is not a serial device path")
-    try:
-        baud = int(baud_text) if baud_text else DEFAULT_BAUD
-    except ValueError:
-        raise EndpointError(f"endpoint {spec!r}: baud rate {baud_text!r} is not a number") from None
-    if baud <= 0:
-        raise EndpointError(f"endpoint {spec!r}: baud rate must be positive, got {baud}")
-    return device, baud
+    """The Endpoint `spec` names (pymavlink or MAVSDK spelling); EndpointError if none. The
+    spelling is the autopilot link's (`companion.autopilot.connection`): one parser for both."""
+    link = connection.parse_endpoint(spec)
+    if link.kind == "serial":
+        return Endpoint(spec, link.device, "serial", link.baud)
+    url = link.pymavlink()
+    return Endpoint(spec, url, url.partition(":")[0])
 
 
 def check_bindable(endpoint: Endpoint) -> None:

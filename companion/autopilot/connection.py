@@ -7,6 +7,9 @@ Accepted (pymavlink style, then MAVSDK style):
     tcp:127.0.0.1:5760       tcpout://127.0.0.1:5760 tcp://host:port connect to a TCP server
     tcpin:0.0.0.0:5760       tcpin://0.0.0.0:5760                   accept TCP clients
     serial:/dev/ttyAMA0:921600  /dev/ttyAMA0:921600  /dev/ttyAMA0,921600  serial:///dev/ttyUSB0:57600
+    COM3  COM3,57600                                                 a Windows serial port
+
+Schemes are case-blind. The ground tool (ground/endpoints.py) parses its endpoints here too.
 
 `udp:` without `//` is pymavlink's listening UDP; `udp://` is MAVSDK's legacy listening UDP.
 """
@@ -31,6 +34,7 @@ _ALIASES: dict[str, Kind] = {
     "serial": "serial",
 }
 _DEFAULT_BAUD = 57600
+_WINDOWS_PORT = re.compile(r"COM\d+\b", re.IGNORECASE)
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,15 +74,15 @@ def parse_endpoint(spec: str) -> Endpoint:
     if not isinstance(spec, str) or not spec.strip():
         raise EndpointError(f"empty autopilot connection string {spec!r}: try udpin:0.0.0.0:14550")
     text = spec.strip()
-    if text.startswith("/"):
+    if text.startswith("/") or _WINDOWS_PORT.match(text):
         return _serial(text, spec)
-    m = re.fullmatch(r"([a-z]+):(//)?(.*)", text)
-    if m is None or m.group(1) not in _ALIASES:
+    m = re.fullmatch(r"([a-zA-Z]+):(//)?(.*)", text)
+    if m is None or m.group(1).lower() not in _ALIASES:
         raise EndpointError(
             f"unknown autopilot connection {spec!r}: use one of udpin:HOST:PORT, udpout:HOST:PORT, "
             "tcp:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD (or the MAVSDK forms udpin://...)"
         )
-    kind = _ALIASES[m.group(1)]
+    kind = _ALIASES[m.group(1).lower()]
     rest = m.group(3)
     if kind == "serial":
         return _serial(rest, spec)
@@ -99,7 +103,7 @@ def parse_endpoint(spec: str) -> Endpoint:
 
 
 def _serial(rest: str, spec: str) -> Endpoint:
-    m = re.fullmatch(r"(/[^:,]+)(?:[:,](\d+))?", rest)
+    m = re.fullmatch(r"(/[^:,]+|COM\d+)(?:[:,](\d+))?", rest, re.IGNORECASE)
     if m is None:
         raise EndpointError(f"{spec!r}: expected a serial device like /dev/ttyAMA0:921600")
     baud = int(m.group(2)) if m.group(2) else _DEFAULT_BAUD

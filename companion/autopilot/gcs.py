@@ -33,12 +33,11 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from companion.autopilot.codec import mavlink2
+from companion.mavlink_schema import TEXT_PREFIX, estimate_name
 
 log = logging.getLogger(__name__)
 
-COMPONENT_ID = 191  #: MAV_COMP_ID_ONBOARD_COMPUTER
 TEXT_BURST, TEXT_PERIOD_S = 5, 2.0  #: STATUSTEXT rate limit: a burst, then one per period
-TEXT_PREFIX = "SWL: "
 CommandResult = int | Awaitable[int]
 CommandHandler = Callable[[Sequence[float]], CommandResult]
 
@@ -164,10 +163,10 @@ class GcsComponent:
         mav = self.link.mav
         start = self.bytes_sent
         for name, value in (
-            (f"R{e.sender_id}", e.range_m),
-            (f"B{e.sender_id}", math.degrees(e.bearing_rad)),
-            (f"RSD{e.sender_id}", e.range_sd_m),
-            (f"BSD{e.sender_id}", math.degrees(e.bearing_sd_rad)),
+            (estimate_name("R", e.sender_id), e.range_m),
+            (estimate_name("B", e.sender_id), math.degrees(e.bearing_rad)),
+            (estimate_name("RSD", e.sender_id), e.range_sd_m),
+            (estimate_name("BSD", e.sender_id), math.degrees(e.bearing_sd_rad)),
         ):
             n = self.link.send_message(
                 mav.named_value_float_encode(time_boot_ms, name.encode(), float(value))
