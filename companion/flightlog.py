@@ -34,6 +34,8 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from companion.jsonsafe import dumps_compact
+
 __all__ = [
     "TOPICS",
     "FlightLog",
@@ -167,29 +169,6 @@ class LogRecord:
     data: dict[str, Any]
 
 
-def _clean(value: Any) -> Any:
-    """JSON-safe: NaN/inf become null (JSON has no NaN), tuples lists, numpy scalars floats."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if hasattr(value, "tolist"):  # numpy arrays and scalars, without importing numpy here
-        return _clean(value.tolist())
-    return value
-
-
-def _tolist(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(f"cannot log a {type(value).__name__}")
-
-
-#: one encoder for every record (json.dumps with options builds a new one per call)
-_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_tolist).encode
-
-
 class FlightLog:
     """An MCAP writer for one daemon run. Use as a context manager or call `close()`.
 
@@ -253,11 +232,7 @@ class FlightLog:
             return
         channel_id = self._channel(topic)
         body = {"t_s": t_s, **record}
-        try:  # fast path: finite numbers; numpy arrays through .tolist()
-            text = _ENCODE(body)
-        except ValueError:  # a NaN or infinity somewhere: written as null
-            text = json.dumps(_clean(body), separators=(",", ":"))
-        data = text.encode()
+        data = dumps_compact(body).encode()  # numpy through .tolist(), a NaN as null
         log_time = self._offset_ns + int(t_s * 1e9)
         self._seq += 1
         try:

@@ -15,40 +15,16 @@ threads may arrive at once: writes are serialised by a lock.
 
 from __future__ import annotations
 
-import json
-import math
 import threading
 import time
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
-from mcap.writer import CompressionType, Writer
-
+from companion.jsonsafe import dumps_compact
+from companion.mcaplog import JsonMcapWriter
 from ground.errors import ReportError
 
 TOPIC_PREFIX = "/mavlink/"
-
-
-def _clean(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, bytes | bytearray):
-        return value.hex()
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    return value
-
-
-def _hex(value: Any) -> str:
-    if isinstance(value, bytes | bytearray):
-        return value.hex()
-    raise TypeError(f"cannot record a {type(value).__name__}")
-
-
-#: one encoder for every record: `json.dumps` with options builds a new one per call
-_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_hex)
 
 
 def message_record(msg: Any, endpoint: str, t_s: float) -> dict[str, Any]:
@@ -79,42 +55,31 @@ class GroundRecorder:
     def __init__(self, path: str | Path, flush_interval_s: float = 1.0) -> None:
         self.path = Path(path)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            self._log = JsonMcapWriter(self.path, library="swarmlink ground")
         except OSError as exc:
             raise ReportError(f"cannot create the record {self.path}: {exc.strerror}") from exc
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
-        self._writer.start(profile="", library="swarmlink ground")
         self._offset_ns = time.time_ns() - time.monotonic_ns()
-        self._channels: dict[str, int] = {}
         self._lock = threading.Lock()
-        self._seq = 0
         self.flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
-        self.count = 0
         self._closed = False
+
+    @property
+    def count(self) -> int:
+        """Messages recorded so far."""
+        return self._log.count
 
     def write(self, topic: str, record: dict[str, Any]) -> None:
         """Append one JSON record (it carries its monotonic `t_s`)."""
-        try:  # fast path: finite numbers, text, lists (bytes as hex)
-            text = _ENCODER.encode(record)
-        except ValueError:  # a NaN or infinity somewhere: written as null
-            text = json.dumps(_clean(record), separators=(",", ":"))
-        data = text.encode()
+        data = dumps_compact(record).encode()  # bytes as hex, a NaN or infinity as null
         t_ns = self._offset_ns + int(record["t_s"] * 1e9)
         with self._lock:
             if self._closed:
                 return
-            channel = self._channels.get(topic)
-            if channel is None:
-                channel = self._channels[topic] = self._writer.register_channel(topic, "json", 0)
-            self._seq += 1
-            self._writer.add_message(channel, t_ns, data, t_ns, sequence=self._seq)
-            self.count += 1
+            self._log.write(self._log.channel(topic), t_ns, data)
             now = time.monotonic()
             if now - self._last_flush >= self.flush_interval_s:
-                self._writer.flush()
-                self._file.flush()
+                self._log.flush()
                 self._last_flush = now
 
     def message(self, msg: Any, endpoint: str, t_s: float) -> None:
@@ -126,8 +91,7 @@ class GroundRecorder:
             if self._closed:
                 return
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            self._log.close(fsync=False)
 
     def __enter__(self) -> GroundRecorder:
         return self

@@ -32,11 +32,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.flightlog import FlightLogError, read_flightlog
+from companion.jsonsafe import json_safe
 from ground import companion_link as cl
 from ground.errors import ReportError
+from ground.geo import lat_lon_to_ne
 from ground.metrics import SquareArena, run_metrics
 from ground.record import TOPIC_PREFIX
-from ground.view import _project
 
 DEFAULT_RATE_HZ = 10.0
 DEFAULT_MAX_AGE_S = 3.0  #: an estimate older than this no longer counts (companions send ~1 Hz)
@@ -90,7 +91,7 @@ def load_flight(path: str | Path) -> FlightData:
                 if lat == 0.0 and lon == 0.0:
                     continue
                 origin = origin or (lat, lon)
-                n, e = _project(lat, lon, origin)
+                n, e = lat_lon_to_ne(lat, lon, origin)
                 _append(data.global_[sysid], t, n, e)
             elif kind == "ATTITUDE":
                 data.yaw[sysid][0].append(t)
@@ -247,18 +248,6 @@ def evaluate(
     return m
 
 
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    return value
-
-
 def plot(arrays: FlightArrays, metrics: dict[str, Any], out_dir: Path) -> list[Path]:
     """tracks.png (the flight from above) and errors.png (range and bearing error per pair)."""
     import matplotlib
@@ -318,7 +307,8 @@ def write_report(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     metrics["record"] = str(record)
-    (out / "report.json").write_text(json.dumps(_json_safe(metrics), indent=1) + "\n")
+    text = json.dumps(json_safe(metrics), indent=1, allow_nan=False)
+    (out / "report.json").write_text(text + "\n")
     if with_plots:
         metrics["plots"] = [str(p) for p in plot(arrays, metrics, out)]
     return metrics

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from ground import companion_link as cl
+from ground.geo import lat_lon_to_ne
 from ground.metrics import true_rel_body_m
 
-EARTH_RADIUS_M = 6_371_000.0
 LOST_AFTER_S = 5.0  #: a system silent this long is shown as lost (and said once)
 ESTIMATE_FIELDS = ("range_m", "bearing_rad", "range_sd_m", "bearing_sd_rad")
 
@@ -161,7 +161,7 @@ class SwarmView:
                 return  # no fix
             if self.origin is None:
                 self.origin = (lat, lon)
-            v.north_m, v.east_m = _project(lat, lon, self.origin)
+            v.north_m, v.east_m = lat_lon_to_ne(lat, lon, self.origin)
             v.down_m = -msg.relative_alt / 1000.0
             v.vn_mps, v.ve_mps = msg.vx / 100.0, msg.vy / 100.0
             if msg.hdg != 65535 and not math.isfinite(v.yaw_rad):
@@ -267,11 +267,3 @@ class SwarmView:
 
     def _event(self, t_s: float, sysid: int, kind: str, text: str, severity: int = 6) -> None:
         self._events.append(Event(t_s, sysid, kind, text, severity))
-
-
-def _project(lat: float, lon: float, origin: tuple[float, float]) -> tuple[float, float]:
-    """North and east metres of (lat, lon) from `origin` (equirectangular: a field is small)."""
-    lat0, lon0 = origin
-    north = math.radians(lat - lat0) * EARTH_RADIUS_M
-    east = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
-    return north, east

@@ -53,12 +53,12 @@ from companion.autopilot.errors import EndpointError, SigningKeyError
 from companion.autopilot.signing import MavlinkSigning
 from companion.autopilot.transport import MavlinkTransport
 from companion.core.frames import body_to_ne, wrap_angle
+from ground.geo import ne_to_lat_lon
 from sitl_harness.errors import ParameterError
 from sitl_harness.truth import TruthPose, truth_key
 from sitl_harness.vehicle_model import (
     ACCEPTED,
     DENIED,
-    EARTH_RADIUS_M,
     FAILED,
     ORIGIN_ALT_AMSL_M,
     ORIGIN_LAT_DEG,
@@ -510,10 +510,7 @@ def _int(value: float) -> int:
 
 def _geodetic(north_m: float, east_m: float) -> tuple[int, int]:
     """Arena metres to GLOBAL_POSITION_INT lat/lon (degE7), flat earth around the origin."""
-    lat = ORIGIN_LAT_DEG + math.degrees(north_m / EARTH_RADIUS_M)
-    lon = ORIGIN_LON_DEG + math.degrees(
-        east_m / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
-    )
+    lat, lon = ne_to_lat_lon(north_m, east_m, (ORIGIN_LAT_DEG, ORIGIN_LON_DEG))
     return int(round(lat * 1e7)), int(round(lon * 1e7))
 
 

@@ -22,13 +22,14 @@ from companion.autopilot.codec import mavlink2
 from companion.autopilot.connection import Endpoint
 from companion.autopilot.signing import MavlinkSigning
 from companion.core.frames import body_to_ne, wrap_angle
+from ground.geo import SIM_ORIGIN_LAT_LON
 from sitl_harness.dynamics import Dynamics, DynamicsName, GuidedParams, MulticopterParams
 from sitl_harness.errors import ParameterError
 
 log = logging.getLogger(__name__)
 
-ORIGIN_LAT_DEG, ORIGIN_LON_DEG, ORIGIN_ALT_AMSL_M = 52.0, 4.37, 45.0
-EARTH_RADIUS_M = 6_378_137.0
+ORIGIN_LAT_DEG, ORIGIN_LON_DEG = SIM_ORIGIN_LAT_LON  #: the arena's origin (ground.geo)
+ORIGIN_ALT_AMSL_M = 45.0
 #: parameters each flavour answers (PARAM_REQUEST_READ/LIST, PARAM_SET; all REAL32); the
 #: setpoint timeouts (ArduPilot GUID_TIMEOUT, PX4 COM_OF_LOSS_T) and PX4's take-off height act
 DEFAULT_PARAMS: dict[str, dict[str, float]] = {

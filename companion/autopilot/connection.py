@@ -78,9 +78,11 @@ def parse_endpoint(spec: str) -> Endpoint:
         return _serial(text, spec)
     m = re.fullmatch(r"([a-zA-Z]+):(//)?(.*)", text)
     if m is None or m.group(1).lower() not in _ALIASES:
+        scheme = "" if m is None else f"unknown scheme {m.group(1)!r}; "
         raise EndpointError(
-            f"unknown autopilot connection {spec!r}: use one of udpin:HOST:PORT, udpout:HOST:PORT, "
-            "tcp:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD (or the MAVSDK forms udpin://...)"
+            f"unknown autopilot connection {spec!r}: {scheme}use one of udpin:HOST:PORT, "
+            "udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD (or the MAVSDK "
+            "forms udpin://...)"
         )
     kind = _ALIASES[m.group(1).lower()]
     rest = m.group(3)

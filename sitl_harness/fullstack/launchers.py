@@ -34,14 +34,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ground.geo import M_PER_DEG as M_PER_DEG_LAT  # noqa: F401 - the earth model, re-exported
+from ground.geo import SIM_ORIGIN_LAT_LON, lat_lon_to_ne, ne_to_lat_lon
 from sitl_harness.errors import ParameterError
 from sitl_harness.fullstack.processes import ChildSpec
 from sitl_harness.truth import TruthPose
 
-#: metres per degree of latitude (spherical earth, fine for a room-sized arena)
-M_PER_DEG_LAT = 111_320.0
 #: the shared origin (south-west arena corner) ArduPilot/PX4 homes are placed around
-DEFAULT_ORIGIN_LAT_LON_ALT = (52.0, 4.37, 0.0)
+DEFAULT_ORIGIN_LAT_LON_ALT = (*SIM_ORIGIN_LAT_LON, 0.0)
 
 
 @dataclass(frozen=True)
@@ -103,27 +103,6 @@ def start_positions(
                     f"or fly fewer drones"
                 )
     return [(float(nn), float(ee)) for nn, ee in homes]
-
-
-def ne_to_lat_lon(
-    north_m: float, east_m: float, origin: Sequence[float] = DEFAULT_ORIGIN_LAT_LON_ALT
-) -> tuple[float, float]:
-    """A point of the shared local frame as latitude/longitude around `origin` (flat earth)."""
-    lat0, lon0 = origin[0], origin[1]
-    lat = lat0 + north_m / M_PER_DEG_LAT
-    lon = lon0 + east_m / (M_PER_DEG_LAT * math.cos(math.radians(lat0)))
-    return lat, lon
-
-
-def lat_lon_to_ne(
-    lat_deg: float, lon_deg: float, origin: Sequence[float] = DEFAULT_ORIGIN_LAT_LON_ALT
-) -> tuple[float, float]:
-    """The inverse of `ne_to_lat_lon`: a latitude/longitude as (north, east) metres of the
-    shared frame around `origin` (flat earth, the same constants)."""
-    lat0, lon0 = origin[0], origin[1]
-    north_m = (lat_deg - lat0) * M_PER_DEG_LAT
-    east_m = (lon_deg - lon0) * M_PER_DEG_LAT * math.cos(math.radians(lat0))
-    return north_m, east_m
 
 
 class Launcher:

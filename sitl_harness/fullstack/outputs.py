@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ import numpy as np
 
 from companion.core.types import Rule
 from companion.flightlog import read_flightlog
+from companion.jsonsafe import json_safe
 from ground.metrics import SquareArena, rule_counts, run_metrics
 from sitl_harness.errors import SimError
 from sitl_harness.fullstack.launchers import DroneSlot
@@ -132,26 +132,9 @@ def write_outputs(
     out = {**metrics, **facts}
     out["timing_s"] = {**timing_s, "outputs": time.monotonic() - t_out}
     path = out_dir / "metrics.json"
-    path.write_text(json.dumps(_json_safe(out), indent=2) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(json_safe(out), indent=2, allow_nan=False) + "\n", encoding="utf-8")
     files["metrics"] = path
     return out, files
-
-
-def _json_safe(value: Any) -> Any:
-    """NaN/inf to null, numpy to Python, paths to strings: strict JSON."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 @dataclass(frozen=True)

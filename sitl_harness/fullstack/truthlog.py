@@ -13,22 +13,21 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import struct
 import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
+from companion.mcaplog import JsonMcapWriter
 from sitl_harness.truth import TruthPose, truth_key
 
 _NUM = {"type": "number"}
@@ -58,22 +57,20 @@ class TruthRecorder:
 
     def __init__(self, path: Path, flush_interval_s: float = 1.0):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
-        self._writer.start(profile="", library="swarmlink")
-        self._schema_id = self._writer.register_schema(
-            "swarmlink.TruthPose", "jsonschema", json.dumps(TRUTH_SCHEMA).encode()
-        )
-        self._channels: dict[str, int] = {}
+        self._log = JsonMcapWriter(self.path, library="swarmlink")
+        self._fh = self._log.file  # the open file, which a test closes unfinished (a kill)
         self._lock = threading.Lock()
         self._latest: dict[str, TruthPose] = {}
         self._last_flush: float | None = None
         self.flush_interval_s = flush_interval_s
-        self.count = 0
         self.bad_payloads = 0
         self._closed = False
         self._subscriber: Any = None
+
+    @property
+    def count(self) -> int:
+        """Poses recorded so far."""
+        return self._log.count
 
     def attach(self, session: Any, swarm: str) -> None:
         """Subscribe to every truth pose of `swarm` on an open zenoh session."""
@@ -99,19 +96,12 @@ class TruthRecorder:
             if self._closed:
                 return
             self._latest[pose.node] = pose
-            channel = self._channels.get(pose.node)
-            if channel is None:
-                channel = self._writer.register_channel(
-                    f"/truth/{pose.node}", "json", self._schema_id
-                )
-                self._channels[pose.node] = channel
-            now_ns = time.time_ns()
-            self.count += 1
-            self._writer.add_message(channel, now_ns, data, now_ns, sequence=self.count)
+            channel = self._log.channel(f"/truth/{pose.node}", TRUTH_SCHEMA)
+            self._log.write(channel, time.time_ns(), data)
             if self._last_flush is None:
                 self._last_flush = rx_t_s
             elif rx_t_s - self._last_flush >= self.flush_interval_s:
-                self._writer.flush()
+                self._log.flush()
                 self._last_flush = rx_t_s
 
     def latest(self) -> dict[str, TruthPose]:
@@ -128,12 +118,7 @@ class TruthRecorder:
             if self._closed:
                 return
             self._closed = True
-            try:
-                self._writer.finish()
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
-            finally:
-                self._fh.close()
+            self._log.close()
 
     def __enter__(self) -> TruthRecorder:
         return self
