@@ -27,14 +27,14 @@ from collections import Counter
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 
 from companion.jsonsafe import dumps_compact
+from companion.mcaplog import JsonMcapWriter
 
 __all__ = [
     "TOPICS",
@@ -188,40 +188,25 @@ class FlightLog:
         self.path = Path(path)
         self.flush_interval_s = float(flush_interval_s)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            self._log = JsonMcapWriter(self.path, library="swarmlink", metadata=metadata)
         except OSError as exc:
             raise FlightLogError(f"cannot create flight log {self.path}: {exc.strerror}") from exc
         mono = time.monotonic() if clock_t_s is None else clock_t_s
         self._offset_ns = time.time_ns() - int(mono * 1e9)
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
-        self._writer.start(profile="", library="swarmlink")
-        self._channels: dict[str, int] = {}
-        self._seq = 0
         self._last_flush_t_s = mono
         self.counts: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self.failed: OSError | None = None
         self.dropped = 0
         self._closed = False
-        if metadata:
-            self._writer.add_metadata("swarmlink", {str(k): str(v) for k, v in metadata.items()})
         self.flush(mono)
         if self.failed is not None:  # at start-up a disk that cannot take the log is an error
             self.close()
             raise FlightLogError(f"cannot write flight log {self.path}: {self.failed}")
 
     def _channel(self, topic: str) -> int:
-        channel_id = self._channels.get(topic)
-        if channel_id is None:
-            if topic not in TOPICS:
-                raise FlightLogError(f"unknown flight-log topic {topic!r}; known: {list(TOPICS)}")
-            schema = TOPICS[topic]
-            schema_id = self._writer.register_schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            channel_id = self._writer.register_channel(topic, "json", schema_id)
-            self._channels[topic] = channel_id
-        return channel_id
+        if topic not in TOPICS:
+            raise FlightLogError(f"unknown flight-log topic {topic!r}; known: {list(TOPICS)}")
+        return self._log.channel(topic, TOPICS[topic])
 
     def write(self, topic: str, t_s: float, record: Mapping[str, Any]) -> None:
         """Append one message on `topic` at daemon time `t_s`; flushes when the interval is up."""
@@ -233,10 +218,8 @@ class FlightLog:
         channel_id = self._channel(topic)
         body = {"t_s": t_s, **record}
         data = dumps_compact(body).encode()  # numpy through .tolist(), a NaN as null
-        log_time = self._offset_ns + int(t_s * 1e9)
-        self._seq += 1
         try:
-            self._writer.add_message(channel_id, log_time, data, log_time, sequence=self._seq)
+            self._log.write(channel_id, self._offset_ns + int(t_s * 1e9), data)
         except OSError as exc:
             self._fail(exc)
             return
@@ -254,7 +237,7 @@ class FlightLog:
             return
         self._last_flush_t_s = time.monotonic() if t_s is None else t_s
         try:
-            self._writer.flush()
+            self._log.flush()
         except OSError as exc:
             self._fail(exc)
 
@@ -271,17 +254,12 @@ class FlightLog:
         self._closed = True
         try:
             if self.failed is None:
-                self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
-        except OSError as exc:
-            self._fail(exc)
-        finally:
-            try:
-                self._file.close()
-            except OSError as exc:  # buffered bytes that cannot reach the disk
-                if self.failed is None:
-                    self._fail(exc)
+                self._log.close()
+            else:
+                self._log.abort()
+        except OSError as exc:  # the summary, or buffered bytes, that cannot reach the disk
+            if self.failed is None:
+                self._fail(exc)
 
     def __enter__(self) -> FlightLog:
         return self

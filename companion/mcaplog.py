@@ -4,6 +4,7 @@ messages numbered in order, `flush` closing the chunk so a kill loses at most wh
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Mapping
@@ -69,7 +70,7 @@ class JsonMcapWriter:
 
     def close(self, fsync: bool = True) -> None:
         """Write the summary (index, statistics), fsync and close; idempotent. The file is
-        closed even when finishing fails (the error is raised after)."""
+        closed even when finishing fails, and that first error is the one raised."""
         if self.closed:
             return
         self.closed = True
@@ -78,5 +79,16 @@ class JsonMcapWriter:
             self._file.flush()
             if fsync:
                 os.fsync(self._file.fileno())
-        finally:
-            self._file.close()
+        except BaseException:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            raise
+        self._file.close()
+
+    def abort(self) -> None:
+        """Close the file without its summary (after a disk error: what was flushed stays
+        readable, as after a kill); idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        self._file.close()

@@ -81,3 +81,15 @@ def test_a_flushed_chunk_is_readable_from_a_file_never_closed(tmp_path):
     assert [r.data for r in read_flightlog(path)] == [{"t_s": 0}]
     log.close(fsync=False)
     assert len(list(read_flightlog(path))) == 2
+
+
+def test_abort_closes_without_a_summary_and_keeps_what_was_flushed(tmp_path):
+    path = tmp_path / "failed.mcap"
+    log = JsonMcapWriter(path, library="test")
+    ch = log.channel("/x", SCHEMA)
+    log.write(ch, 1, b'{"t_s":0}')
+    log.flush()
+    log.abort()
+    log.abort()  # idempotent
+    assert log.closed and [r.data for r in read_flightlog(path)] == [{"t_s": 0}]
+    assert not path.read_bytes().endswith(b"\x89MCAP0\r\n")  # no footer: never finished
