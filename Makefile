@@ -31,7 +31,7 @@ format: setup
 test: setup
 	$(VENV)/bin/ruff check .
 	$(PY) scripts/results_pages.py --check  # the results pages match their stored outputs
-	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet  # a broken link fails
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict  # a broken link fails (not --quiet: it hides the warnings strict counts)
 	$(VENV)/bin/swarmlink fly --warm-up  # compile the numba kernels once, not in each daemon test
 	$(PY) -m pytest
 
