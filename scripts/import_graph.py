@@ -2,8 +2,9 @@
 
 The layers point one way (DESIGN.md): swarmlink -> sitl_harness -> ground -> companion ->
 radio_drivers, and companion.core imports nothing of the project but itself. Every import counts,
-top-level or lazy (inside a function): a lazy import is still a dependency. Cycles are searched
-among module-level imports only (a lazy import cannot deadlock a module's initialisation).
+top-level or lazy (inside a function): a lazy import is still a dependency, so it counts for the
+back-edges and for the cycles alike (a circle closed by a lazy import cannot deadlock a module's
+initialisation, but the modules on it still cannot be understood, tested or replaced one by one).
 
     python scripts/import_graph.py           # summary; exit 1 on a back-edge or a cycle
     python scripts/import_graph.py --json    # the whole graph as JSON
@@ -117,12 +118,12 @@ def back_edges(edges: list[Edge]) -> list[Edge]:
 
 
 def cycles(edges: list[Edge]) -> list[list[str]]:
-    """Strongly connected components (> 1 module) of the module-level import graph (Tarjan)."""
+    """Strongly connected components (> 1 module) of the import graph, lazy imports included
+    (Tarjan)."""
     succ: dict[str, set[str]] = {}
     for e in edges:
-        if not e.lazy:
-            succ.setdefault(e.src, set()).add(e.dst)
-            succ.setdefault(e.dst, set())
+        succ.setdefault(e.src, set()).add(e.dst)
+        succ.setdefault(e.dst, set())
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []

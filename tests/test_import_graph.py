@@ -1,4 +1,5 @@
-"""The import layering of DESIGN.md holds in the source: no back-edge, no module-level cycle."""
+"""The import layering of DESIGN.md holds in the source: no back-edge, and no cycle even counting
+lazy imports."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ def test_no_import_points_against_the_layers():
     assert [f"{e.src} -> {e.dst}" for e in ig.back_edges(edges)] == []
 
 
-def test_no_module_level_import_cycle():
+def test_no_import_cycle_counting_lazy_imports():
     ig = _import_graph()
     assert ig.cycles(ig.graph()) == []
 
@@ -45,3 +46,16 @@ def test_the_scan_sees_a_back_edge_and_a_cycle(tmp_path):
     assert ("companion.core.a", "companion.b", False) in bad  # core reaching outside itself
     assert ("radio_drivers.x", "companion.b", True) in bad  # a lazy import still counts
     assert ig.cycles(edges) == [["companion.b", "companion.core.a"]]
+
+
+def test_a_circle_closed_by_a_lazy_import_is_found(tmp_path):
+    """a -> b at module level, b -> c -> a inside functions: one circle of three."""
+    ig = _import_graph()
+    (tmp_path / "companion").mkdir()
+    (tmp_path / "companion" / "__init__.py").write_text("")
+    (tmp_path / "companion" / "a.py").write_text("from companion import b\n")
+    (tmp_path / "companion" / "b.py").write_text("def f():\n    import companion.c\n")
+    (tmp_path / "companion" / "c.py").write_text("class C:\n    from companion.a import x\n")
+    (tmp_path / "companion" / "d.py").write_text("from companion import a\n")  # on no circle
+    edges = ig.graph(tmp_path)
+    assert ig.cycles(edges) == [["companion.a", "companion.b", "companion.c"]]

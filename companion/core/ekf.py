@@ -276,19 +276,15 @@ def _predict_update(
     n_gated = np.zeros(n, dtype=np.int64)
     x_new = np.empty((n, N_STATE))
     P_new = np.empty((n, N_STATE, N_STATE))
-    if compiled.enabled():
-        enc = encode(flat, n)
-        if enc is not None:
-            from companion.core.compiled import ekf_kernels as kern
-
-            kern.step_bank(
-                np.ascontiguousarray(xf), np.ascontiguousarray(Pf),
-                _EMPTY if dt is None else np.ascontiguousarray(dt), dt is not None,
-                _noise_var(process), *enc, x_new, P_new, n_gated,
-            )  # fmt: skip
-            return UpdateResult(
-                x_new.reshape(x.shape), P_new.reshape(P.shape), n_gated.reshape(batch)
-            )
+    kern = _kernels()
+    enc = None if kern is None else encode(flat, n)
+    if enc is not None:  # every observation of a kind the kernels know
+        kern.step_bank(
+            np.ascontiguousarray(xf), np.ascontiguousarray(Pf),
+            _EMPTY if dt is None else np.ascontiguousarray(dt), dt is not None,
+            _noise_var(process), *enc, x_new, P_new, n_gated,
+        )  # fmt: skip
+        return UpdateResult(x_new.reshape(x.shape), P_new.reshape(P.shape), n_gated.reshape(batch))
     q = _noise_var(process)[:, None]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         for start in range(0, n, CHUNK):
@@ -299,6 +295,18 @@ def _predict_update(
 
 
 _EMPTY = np.empty(0)
+
+
+def _kernels():
+    """The compiled EKF kernels when they are to be used now (`compiled.enabled()`: numba
+    there, no `use_numpy` in force), else None: the numpy code here, the reference."""
+    if not compiled.enabled():
+        return None
+    from companion.core.compiled import ekf_kernels
+
+    return ekf_kernels
+
+
 #: observation kinds the compiled kernels know (exact types: a subclass may change the maths)
 _KINDS = {OwnStateModel: 0, RssiModel: 1, UwbRangeModel: 2}
 
@@ -559,9 +567,8 @@ def log_likelihood(x: ArrayLike, P: ArrayLike, obs: Observation) -> NDArray[np.f
     P = np.asarray(P, dtype=float)
     model = obs.model
     kind = _KINDS.get(type(model), 0)
-    if kind and compiled.enabled() and x.shape[-1:] == (N_STATE,):
-        from companion.core.compiled import ekf_kernels as kern
-
+    kern = _kernels() if kind and x.shape[-1:] == (N_STATE,) else None
+    if kern is not None:
         batch = x.shape[:-1]
         n = math.prod(batch)
         z = np.broadcast_to(np.asarray(obs.z, dtype=float), batch + (1,)).reshape(n)
@@ -610,9 +617,8 @@ def health_check(
     n = math.prod(batch)
     xf, Pf = x.reshape(n, N_STATE), P.reshape(n, N_STATE, N_STATE)
     good = np.empty(n, dtype=bool)
-    if compiled.enabled():
-        from companion.core.compiled import ekf_kernels as kern
-
+    kern = _kernels()
+    if kern is not None:
         kern.healthy_bank(
             np.ascontiguousarray(xf), np.ascontiguousarray(Pf), float(max_var), float(sym_rtol),
             good,

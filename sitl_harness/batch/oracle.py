@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.brain import OwnArrays, decide_step, initial_state
+from companion.core.brain import OwnArrays, initial_state, select_backend
 from companion.core.frames import ne_to_body
 from companion.core.state import VX_I, VX_JRI, Z_I, Z_J, X
 from sitl_harness.batch.simulator import Cell, Decision, brain_params
@@ -28,6 +28,7 @@ class OracleDecider:
     def __init__(self, cell: Cell, n_runs: int) -> None:
         n = cell.team_size
         self.params = brain_params(cell)
+        self._backend = select_backend(self.params)
         self.v_nominal_mps = self.params.task.v_nominal_mps
         self.n = n
         self.n_slots = max(1, n - 1)
@@ -90,7 +91,7 @@ class OracleDecider:
         own = OwnArrays(
             own_vel_b[..., 0], own_vel_b[..., 1], yaw, h, pos_ne_m[..., 0], pos_ne_m[..., 1]
         )
-        state, cmd, rule, _ = decide_step(self.params, state, t_s, own)
+        state, cmd, rule, _ = self._backend.decide(state, t_s, own)
         self._direction = state.direction_ne
         self._clock = state.clock_s
         est = np.zeros((r, n, n, 2))

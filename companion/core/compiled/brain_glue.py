@@ -1,20 +1,57 @@
-"""The Brain's compiled path: `brain.ingest` and `brain.decide_step` ("paper" and "combined"
-policies) on the kernels of `brain_kernels`, with the same inputs and outputs as the numpy
-reference in `brain`; and `SingleStep`, a single `Brain`'s whole step in one kernel call into
-arrays allocated once (the daemon's form: no per-step reshapes or conversions of the state)."""
+"""The compiled backend (`NumbaBackend`): the Brain's ingest and decision ("paper" and
+"combined" policies) on the kernels of `brain_kernels`, with the same inputs and outputs as the
+numpy reference (`companion.core.reference`), and a single Brain's whole step in one kernel
+call into arrays allocated once (the daemon's form: no per-step reshapes or conversions).
+
+`support(params)` is the one answer to "what do the kernels implement for these parameters?";
+`brain.select_backend` asks it once per Brain and builds the backend from it.
+"""
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.backend import Backend, ReceptionRow, SingleOut, step_by_rounds
+from companion.core.brain_state import BrainState, OwnArrays, ReceptionArrays
 from companion.core.compiled import brain_kernels as bk
+from companion.core.compiled import layout as L
+from companion.core.estimates import before_kernel_decision
+from companion.core.task import weave_on
+
+if TYPE_CHECKING:
+    from companion.core.brain import BrainParams
 
 #: the task policies the decision kernel implements (ORCA stays on numpy)
 POLICIES = ("paper", "combined")
+
+
+class Support(NamedTuple):
+    """What the kernels implement for one BrainParams."""
+
+    ingest: bool  #: the filters' models (exact types: a subclass may change the maths)
+    decide: bool  #: the policy (paper, combined), without the cones of plausible hypotheses
+    fused: bool  #: the whole single-Brain step in one call: both, without margins or weave
+
+
+def support(params: BrainParams) -> Support:
+    """What the kernels implement for `params` (the margins and the start weave are computed
+    on numpy before the decision kernel, which the fused step does not do)."""
+    from companion.core.models import OwnStateModel, ProcessModel, RssiModel, UwbRangeModel
+
+    m = params.models
+    ingest = (
+        type(m.own) is OwnStateModel
+        and type(m.rssi) is RssiModel
+        and type(m.uwb) is UwbRangeModel
+        and type(m.process) is ProcessModel
+    )
+    decide = params.task.policy in POLICIES and params.cones.plausible_nats == 0
+    plain = params.cones.uncertainty_sigmas == 0 and not weave_on(params.task)
+    return Support(ingest, decide, ingest and decide and plain)
 
 
 class _Consts(NamedTuple):
@@ -29,106 +66,60 @@ class _Consts(NamedTuple):
     sched: NDArray[np.float64]
     turn_c: NDArray[np.float64]
     turn_s: NDArray[np.float64]
-    #: all of the above but the edges in one array, and the edges (2, E, 2), for `step_one`
+    #: `step_one`'s packed constants (`layout.CF_*`) and the edges (2, E, 2)
     packed: NDArray[np.float64]
     edges: NDArray[np.float64]
     sizes: tuple[int, int, int]  #: turns, escape speeds, headings in `packed`
 
 
-_CONSTS: dict[int, tuple[object, _Consts]] = {}
-
-
-_SUPPORTED: dict[int, tuple[object, bool]] = {}
-
-
-def supported(params) -> bool:
-    """Do the kernels implement these models (the filters: ingest)? Exact types: a subclass
-    may change the maths. The decision kernels serve `POLICIES` only (`fused_supported`).
-
-    Asked at every step: the answer is kept per (frozen) BrainParams object."""
-    hit = _SUPPORTED.get(id(params))
-    if hit is not None and hit[0] is params:
-        return hit[1]
-    from companion.core.models import OwnStateModel, ProcessModel, RssiModel, UwbRangeModel
-
-    m = params.models
-    answer = (
-        type(m.own) is OwnStateModel
-        and type(m.rssi) is RssiModel
-        and type(m.uwb) is UwbRangeModel
-        and type(m.process) is ProcessModel
-    )
-    if len(_SUPPORTED) > 64:
-        _SUPPORTED.clear()
-    _SUPPORTED[id(params)] = (params, answer)
-    return answer
-
-
-def fused_supported(params) -> bool:
-    """Can `SingleStep` run a whole Brain step with these params (models and policy)?"""
-    return params.task.policy in POLICIES and supported(params)
-
-
-def _consts(params) -> _Consts:
-    """The kernels' constant arrays for one (frozen) BrainParams, built once."""
-    hit = _CONSTS.get(id(params))
-    if hit is not None and hit[0] is params:
-        return hit[1]
+def _consts(params: BrainParams) -> _Consts:
+    """The kernels' constant arrays for one (frozen) BrainParams, every index by its name."""
     m, cp, task = params.models, params.cones, params.task
     K = params.hypotheses
-    ingest_pars = np.array(
-        [
-            params.silence_timeout_s,
-            math.nan if params.init_distance_m is None else params.init_distance_m,
-            params.init_position_sd_m**2,
-            task.arena.side_m * math.sqrt(2.0),
-            math.inf if params.gate_chi2 is None else params.gate_chi2,
-            params.hypothesis_memory_s,
-            m.rssi.pn_dbm,
-            m.rssi.gamma,
-            float(m.rssi.noise_var[0]),
-            float(m.uwb.noise_var[0]),
-        ]
+    ingest_pars = np.empty(L.N_INGEST)
+    ingest_pars[L.IN_TIMEOUT] = params.silence_timeout_s
+    ingest_pars[L.IN_INIT_DISTANCE] = (
+        math.nan if params.init_distance_m is None else params.init_distance_m
     )
-    decide_pars = np.array(
-        [
-            params.silence_timeout_s,
-            cp.radius_m,
-            params.epsilon_alpha_m,
-            cp.kappa_alpha,
-            1.0 if task.avoidance else 0.0,
-            task.v_nominal_mps,
-            task.d_safe_m,
-            params.max_command_speed_mps,
-            cp.max_escape_speed_mps,
-        ]
-    )
+    ingest_pars[L.IN_POSITION_VAR] = params.init_position_sd_m**2
+    ingest_pars[L.IN_DIAGONAL] = task.arena.side_m * math.sqrt(2.0)
+    ingest_pars[L.IN_GATE] = math.inf if params.gate_chi2 is None else params.gate_chi2
+    ingest_pars[L.IN_MEMORY] = params.hypothesis_memory_s
+    ingest_pars[L.IN_RSSI_PN] = m.rssi.pn_dbm
+    ingest_pars[L.IN_RSSI_GAMMA] = m.rssi.gamma
+    ingest_pars[L.IN_RSSI_VAR] = float(m.rssi.noise_var[0])
+    ingest_pars[L.IN_UWB_VAR] = float(m.uwb.noise_var[0])
+    decide_pars = np.empty(L.N_DECIDE)
+    decide_pars[L.DE_TIMEOUT] = params.silence_timeout_s
+    decide_pars[L.DE_RADIUS] = cp.radius_m
+    decide_pars[L.DE_EPSILON] = params.epsilon_alpha_m
+    decide_pars[L.DE_KAPPA] = cp.kappa_alpha
+    decide_pars[L.DE_AVOIDANCE] = 1.0 if task.avoidance else 0.0
+    decide_pars[L.DE_V_NOMINAL] = task.v_nominal_mps
+    decide_pars[L.DE_D_SAFE] = task.d_safe_m
+    decide_pars[L.DE_MAX_COMMAND] = params.max_command_speed_mps
+    decide_pars[L.DE_MAX_ESCAPE] = cp.max_escape_speed_mps
     angles = math.radians(cp.step_deg) * np.arange(cp.n_headings)
     verts, inward = task.arena._edges
-    parts = (
-        ingest_pars,
-        np.array(m.own.noise_var, dtype=float),
-        np.array(m.process.noise_var, dtype=float),
-        np.array(task.arena.centre_ne_m, dtype=float),
-        2.0 * np.pi * np.arange(K) / K if K > 1 else np.zeros(1),
-        decide_pars,
-        np.ascontiguousarray(verts, dtype=float),
-        np.ascontiguousarray(inward, dtype=float),
-        np.array(cp.escape_speeds_mps, dtype=float),
-        np.cos(angles),
-        np.sin(angles),
-    )
-    order = (0, 5, 1, 2, 3, 4, 8, 9, 10)  # step_one's layout of `packed`
-    consts = _Consts(
-        *parts,
-        np.concatenate([parts[i] for i in order]),
-        np.ascontiguousarray(np.stack([parts[6], parts[7]])),
-        (parts[4].size, parts[8].size, parts[9].size),
-    )
-    if len(_CONSTS) > 64:
-        _CONSTS.clear()
-    _CONSTS[id(params)] = (params, consts)
-    return consts
+    own_var = np.array(m.own.noise_var, dtype=float)
+    q = np.array(m.process.noise_var, dtype=float)
+    centre = np.array(task.arena.centre_ne_m, dtype=float)
+    turns = 2.0 * np.pi * np.arange(K) / K if K > 1 else np.zeros(1)
+    sched = np.array(cp.escape_speeds_mps, dtype=float)
+    turn_c, turn_s = np.cos(angles), np.sin(angles)
+    fixed = np.empty(L.CF_TAIL)
+    fixed[L.CF_INGEST : L.CF_INGEST + L.N_INGEST] = ingest_pars
+    fixed[L.CF_DECIDE : L.CF_DECIDE + L.N_DECIDE] = decide_pars
+    fixed[L.CF_OWN_VAR : L.CF_OWN_VAR + L.N_OWN_MEAS] = own_var
+    fixed[L.CF_Q : L.CF_Q + L.N_STATE] = q
+    fixed[L.CF_CENTRE : L.CF_CENTRE + 2] = centre
+    verts = np.ascontiguousarray(verts, dtype=float)
+    inward = np.ascontiguousarray(inward, dtype=float)
+    return _Consts(
+        ingest_pars, own_var, q, centre, turns, decide_pars, verts, inward, sched, turn_c,
+        turn_s, np.concatenate([fixed, turns, sched, turn_c, turn_s]),
+        np.ascontiguousarray(np.stack([verts, inward])), (turns.size, sched.size, turn_c.size),
+    )  # fmt: skip
 
 
 def _flat(a, shape: tuple[int, ...], dtype=np.float64) -> NDArray:
@@ -164,8 +155,8 @@ def _rate(params, own, batch: tuple[int, ...]) -> NDArray:
 _NO_RATE = np.empty(0)
 
 
-_NO_H = np.empty((0, 1, 10))
-_NO_HP = np.empty((0, 1, 10, 10))
+_NO_H = np.empty((0, 1, L.N_STATE))
+_NO_HP = np.empty((0, 1, L.N_STATE, L.N_STATE))
 _NO_HLL = np.empty((0, 1))
 
 
@@ -183,27 +174,26 @@ def _owned(a, shape: tuple[int, ...], dtype, inplace: bool) -> NDArray:
     return np.array(a, dtype=dtype).reshape(shape)
 
 
-def ingest(params, state, own, rx, inplace: bool = False):
-    """`brain.ingest` on the kernels (see there): the new state and the per-slot info.
+def _ingest(c: _Consts, params, state, own, rx, inplace: bool = False):
+    """`reference.ingest` on the kernels (see there): the new state and the per-slot info.
 
     `inplace=True` (a single `Brain`, which owns its state arrays) lets the kernel update the
     state's arrays where they stand instead of copies: the same numbers (the kernel only writes
     the rows it accepts), without copying every filter (at K = 8 and 10 slots, 64 kB) per call.
     """
-    c = _consts(params)
     shape = state.active.shape
     batch = shape[:-1]
     n = state.active.size
     K = params.hypotheses
-    x = _owned(state.x, (n, 10), np.float64, inplace)
-    P = _owned(state.P, (n, 10, 10), np.float64, inplace)
+    x = _owned(state.x, (n, L.N_STATE), np.float64, inplace)
+    P = _owned(state.P, (n, L.N_STATE, L.N_STATE), np.float64, inplace)
     active = _owned(state.active, (n,), np.bool_, inplace)
     last_rx = _owned(state.last_rx_s, (n,), np.float64, inplace)
     last_seq = _owned(state.last_seq, (n,), np.int64, inplace)
     direction = np.ascontiguousarray(state.direction_ne, dtype=float).reshape(-1, 2)
     if K > 1:
-        hx = _owned(state.hx, (n, K, 10), np.float64, inplace)
-        hP = _owned(state.hP, (n, K, 10, 10), np.float64, inplace)
+        hx = _owned(state.hx, (n, K, L.N_STATE), np.float64, inplace)
+        hP = _owned(state.hP, (n, K, L.N_STATE, L.N_STATE), np.float64, inplace)
         hll = _owned(state.hll, (n, K), np.float64, inplace)
     else:
         hx, hP, hll = _NO_H, _NO_HP, _NO_HLL
@@ -243,12 +233,12 @@ def ingest(params, state, own, rx, inplace: bool = False):
     return new, info
 
 
-def decide_step(params, state, t_s, own, cone_margin_m=None):
-    """`brain.decide_step` for the "paper" and "combined" policies on the kernels (see there).
+def _decide(c: _Consts, params, state, t_s, own, cone_margin_m, zeros):
+    """`reference.decide_step` for the "paper" and "combined" policies on the kernels (see
+    there), the margins and the weave's turn given (`estimates.before_kernel_decision`).
 
     `cone_margin_m` `(..., S)` (None: zeros, the paper's cones) is added to the combined radius
     2r of each neighbour's cone in eq. 12, widening it (e.g. by the estimate's uncertainty)."""
-    c = _consts(params)
     shape = state.active.shape
     batch = shape[:-1]
     n = state.active.size
@@ -266,12 +256,12 @@ def decide_step(params, state, t_s, own, cone_margin_m=None):
     direction = np.asarray(state.direction_ne, dtype=float)
     if direction.shape != (*batch, 2):
         direction = np.broadcast_to(direction, (*batch, 2))
-    margin = _zeros(n) if cone_margin_m is None else _flat(cone_margin_m, shape)
+    margin = zeros(n) if cone_margin_m is None else _flat(cone_margin_m, shape)
     o = _own(own, batch)
     bk.decide(
         c.decide_pars, c.verts, c.inward, c.centre, c.sched, c.turn_c, c.turn_s, float(t_s),
         params.task.policy == "combined",
-        np.ascontiguousarray(state.x).reshape(n, 10), state.active.reshape(n),
+        np.ascontiguousarray(state.x).reshape(n, L.N_STATE), state.active.reshape(n),
         np.ascontiguousarray(state.last_rx_s).reshape(n),
         np.ascontiguousarray(direction).reshape(d, 2), margin,
         *(o[i] for i in (0, 1, 2, 4, 5)),
@@ -292,20 +282,6 @@ def decide_step(params, state, t_s, own, cone_margin_m=None):
     return new, cmd.reshape(*batch, 2), rule.reshape(batch), info
 
 
-_ZEROS: dict[int, NDArray] = {}
-
-
-def _zeros(n: int) -> NDArray:
-    """A read-only array of n zeros (shared: the kernels only read it)."""
-    z = _ZEROS.get(n)
-    if z is None:
-        if len(_ZEROS) > 64:
-            _ZEROS.clear()
-        z = _ZEROS[n] = np.zeros(n)
-        z.flags.writeable = False
-    return z
-
-
 class SingleStep:
     """A single Brain's whole step (expire, ingest, decide) in one kernel call.
 
@@ -319,29 +295,28 @@ class SingleStep:
 
     def __init__(self, n_slots: int) -> None:
         self.n_slots = n_slots
-        self.inp = np.zeros(8)
-        self.out_slot = np.empty((n_slots, 8))
-        self.out_f = np.empty(3)
-        self.out_i = np.empty(7, dtype=np.int64)
+        self.inp = np.zeros(L.N_OWN)
+        self.out_slot = np.empty((n_slots, L.N_SLOT_OUT))
+        self.out_f = np.empty(L.N_OUT_F)
+        self.out_i = np.empty(L.N_OUT_I, dtype=np.int64)
         self.out_b = np.empty((2, n_slots), dtype=bool)
-        self.opts = np.empty(7, dtype=np.int64)
+        self.opts = np.empty(L.N_OPTS, dtype=np.int64)
         self.margin = np.zeros(n_slots)
 
-    def run(self, params, state, t_s: float, own, rec: NDArray):
-        """Step `state` (updated in place) by the receptions `rec` (R, 9) (see
-        `brain_kernels.step_one`); returns (per-slot rows, [cmd x, y, wall distance],
-        [rule, rejected, in cones, accepted, ignored, gated, reset], created)."""
-        c = _consts(params)
+    def run(self, c: _Consts, params, state, t_s: float, own, rec: NDArray) -> SingleOut:
+        """Step `state` (updated in place) by the receptions `rec` (R, `layout.N_RX`) (see
+        `brain_kernels.step_one`); the outputs as plain Python numbers."""
         K = params.hypotheses
         inp = self.inp
-        inp[0], inp[1], inp[2], inp[3], inp[4], inp[5] = own[:6]
+        inp[L.OWN_VX], inp[L.OWN_VY], inp[L.OWN_YAW] = own[0], own[1], own[2]
+        inp[L.OWN_HEIGHT], inp[L.OWN_NORTH], inp[L.OWN_EAST] = own[3], own[4], own[5]
         turning = _turning(params, own)
-        inp[6] = own.yaw_rate_radps if turning else 0.0
-        inp[7] = t_s
+        inp[L.OWN_YAW_RATE] = own.yaw_rate_radps if turning else 0.0
+        inp[L.OWN_T] = t_s
         opts = self.opts
-        opts[0], opts[1] = K, params.init_guess == "one_metre"
-        opts[2], opts[3] = turning, params.task.policy == "combined"
-        opts[4], opts[5], opts[6] = c.sizes
+        opts[L.OP_K], opts[L.OP_ONE_METRE] = K, params.init_guess == "one_metre"
+        opts[L.OP_TURNING], opts[L.OP_COMBINED] = turning, params.task.policy == "combined"
+        opts[L.OP_N_TURNS], opts[L.OP_N_SPEEDS], opts[L.OP_N_HEADINGS] = c.sizes
         if K > 1:
             hx, hP, hll = state.hx, state.hP, state.hll
         else:
@@ -351,12 +326,13 @@ class SingleStep:
             state.last_seq, state.direction_ne.reshape(1, 2), hx, hP, hll,
             inp, rec, self.margin, self.out_slot, self.out_f, self.out_i, self.out_b,
         )  # fmt: skip
-        return (
+        f, i = self.out_f.tolist(), self.out_i.tolist()
+        return SingleOut(
+            f[L.OF_CMD_X], f[L.OF_CMD_Y], i[L.OI_RULE], i[L.OI_REJECTED], f[L.OF_WALL_DISTANCE],
+            bool(i[L.OI_IN_CONES]), i[L.OI_ACCEPTED], i[L.OI_IGNORED],
+            i[L.OI_GATED], i[L.OI_RESET], self.out_b[L.OB_CREATED].tolist(),
             self.out_slot.tolist(),
-            self.out_f.tolist(),
-            self.out_i.tolist(),
-            self.out_b[0].tolist(),
-        )
+        )  # fmt: skip
 
 
 _STATE_DTYPES = (np.float64, np.float64, np.bool_, np.float64, np.int64, np.float64)
@@ -365,7 +341,7 @@ _STATE_DTYPES = (np.float64, np.float64, np.bool_, np.float64, np.int64, np.floa
 def owned_state(state, n_slots: int, K: int):
     """`state` itself when its arrays can be updated in place by `SingleStep` (C-contiguous,
     writeable, the kernel's dtypes and shapes), else a state of such copies."""
-    ok = state.x.shape == (n_slots, 10) and state.direction_ne.shape == (2,)
+    ok = state.x.shape == (n_slots, L.N_STATE) and state.direction_ne.shape == (2,)
     arrays = list(state[:6]) + ([state.hx, state.hP, state.hll] if K > 1 else [])
     dtypes = _STATE_DTYPES + ((np.float64,) * 3 if K > 1 else ())
     for a, dt in zip(arrays, dtypes, strict=True):
@@ -374,8 +350,79 @@ def owned_state(state, n_slots: int, K: int):
         ):
             ok = False
     if ok and K > 1:
-        ok = state.hx.shape == (n_slots, K, 10)
+        ok = state.hx.shape == (n_slots, K, L.N_STATE)
     if ok:
         return state
     fix = [np.array(a, dtype=dt) for a, dt in zip(arrays, dtypes, strict=True)]
     return type(state)(*fix) if K > 1 else type(state)(*fix, None, None, None)
+
+
+_NO_REC = np.empty((0, L.N_RX))
+
+
+class NumbaBackend:
+    """The compiled backend for one BrainParams (see `backend.Backend`): the kernels where
+    `support` says they implement the parameters, the numpy `reference` backend elsewhere;
+    which is which is settled here, once."""
+
+    name = "numba"
+
+    def __init__(self, params: BrainParams, supported: Support, reference: Backend) -> None:
+        self.params = params
+        self.support = supported
+        self._c = _consts(params)
+        self._zeros_of: dict[int, NDArray] = {}
+        self.updates_in_place = supported.ingest
+        if not supported.ingest:
+            self.ingest = reference.ingest  # type: ignore[method-assign]
+        if not supported.decide:
+            self.decide = reference.decide  # type: ignore[method-assign]
+        if supported.fused:
+            self._single = SingleStep(params.n_slots)
+            self.step_single = self._step_fused  # type: ignore[method-assign]
+
+    def ingest(
+        self, state: BrainState, own: OwnArrays, rx: ReceptionArrays, inplace: bool = False
+    ) -> tuple[BrainState, dict[str, NDArray]]:
+        """`inplace=True` (a caller that owns the state's arrays) lets the kernel update them
+        where they stand instead of copies: the same numbers, without copying every filter."""
+        return _ingest(self._c, self.params, state, own, rx, inplace)
+
+    def decide(
+        self, state: BrainState, t_s: float, own: OwnArrays
+    ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
+        state, margin = before_kernel_decision(self.params, state, t_s, own)
+        return self.kernel_decide(state, t_s, own, margin)
+
+    def kernel_decide(
+        self,
+        state: BrainState,
+        t_s: float,
+        own: OwnArrays,
+        cone_margin_m: NDArray[np.float64] | None = None,
+    ) -> tuple[BrainState, NDArray[np.float64], NDArray[np.int8], dict[str, NDArray]]:
+        """The decision kernel alone: `cone_margin_m` `(..., S)` (None: zeros, the paper's
+        cones) is added to the combined radius 2r of each neighbour's cone in eq. 12."""
+        return _decide(self._c, self.params, state, t_s, own, cone_margin_m, self._zeros)
+
+    def step_single(
+        self, state: BrainState, t_s: float, own: OwnArrays, rec: list[ReceptionRow]
+    ) -> tuple[BrainState, SingleOut]:
+        return step_by_rounds(self, self.params, state, t_s, own, rec)
+
+    def _step_fused(
+        self, state: BrainState, t_s: float, own: OwnArrays, rec: list[ReceptionRow]
+    ) -> tuple[BrainState, SingleOut]:
+        """`step_single` in one kernel call, the state's own arrays updated in place."""
+        p = self.params
+        state = owned_state(state, p.n_slots, p.hypotheses)
+        rec_a = np.array(rec, dtype=float) if rec else _NO_REC
+        return state, self._single.run(self._c, p, state, t_s, own, rec_a)
+
+    def _zeros(self, n: int) -> NDArray:
+        """A read-only array of n zeros (shared: the kernels only read it)."""
+        z = self._zeros_of.get(n)
+        if z is None:
+            z = self._zeros_of[n] = np.zeros(n)
+            z.flags.writeable = False
+        return z

@@ -13,6 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
+from companion.core.compiled import layout as L
 from companion.core.compiled.ekf_kernels import (
     KIND_RSSI,
     KIND_UWB,
@@ -77,8 +78,8 @@ def _start(x0, P0, z, turn, dist, dn, de, yaw, one_metre, pos_var, var_own):
         b = math.atan2(fy, fx) + turn
         x0[X] = dist * math.cos(b)
         x0[Y] = dist * math.sin(b)
-    for i in range(10):
-        for j in range(10):
+    for i in range(L.N_STATE):
+        for j in range(L.N_STATE):
             P0[i, j] = 0.0
     P0[X, X] = pos_var
     P0[Y, Y] = pos_var
@@ -102,15 +103,10 @@ def _ingest_row(
 
     Returns (status, rows gated, reset): status 0 = ignored (duplicate / older), 1 = accepted,
     2 = accepted by a free slot (a new neighbour). `pars`: see `ingest`; the rest is scratch."""
-    timeout, init_d, pos_var, diag, gate, memory = (
-        pars[0],
-        pars[1],
-        pars[2],
-        pars[3],
-        pars[4],
-        pars[5],
-    )
-    pn, gamma, rssi_var, uwb_var = pars[6], pars[7], pars[8], pars[9]
+    timeout, init_d, pos_var = pars[L.IN_TIMEOUT], pars[L.IN_INIT_DISTANCE], pars[L.IN_POSITION_VAR]
+    diag, gate, memory = pars[L.IN_DIAGONAL], pars[L.IN_GATE], pars[L.IN_MEMORY]
+    pn, gamma = pars[L.IN_RSSI_PN], pars[L.IN_RSSI_GAMMA]
+    rssi_var, uwb_var = pars[L.IN_RSSI_VAR], pars[L.IN_UWB_VAR]
     d = (seq - last_seq[row]) % SEQ_MODULUS
     if d < 0:
         d += SEQ_MODULUS
@@ -144,9 +140,9 @@ def _ingest_row(
             xs, Ps = x[row], P[row]
         else:
             xs, Ps = hx[row, k], hP[row, k]
-        for a in range(10):
+        for a in range(L.N_STATE):
             xp[a] = xs[a]
-            for b in range(10):
+            for b in range(L.N_STATE):
                 Pc[a, b] = Ps[a, b]
         if not was_active:
             _start(xp, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
@@ -160,7 +156,7 @@ def _ingest_row(
                 ll += range_loglik_one(xp, Pc, KIND_RSSI, pn, gamma, rssi_var, r_rssi)
             if has_rng:
                 ll += range_loglik_one(xp, Pc, KIND_UWB, 0.0, 0.0, uwb_var, r_rng)
-        for a in range(10):
+        for a in range(L.N_STATE):
             xc[a] = xp[a]
         g = own_rows(xc, xp, Pc, u, z, own_var, math.inf)
         if has_rssi:
@@ -170,9 +166,9 @@ def _ingest_row(
         bad = not healthy_one(xc, Pc, 1e4, 1e-6)
         if bad:
             _start(xc, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
-        for a in range(10):
+        for a in range(L.N_STATE):
             xs[a] = xc[a]
-            for b in range(10):
+            for b in range(L.N_STATE):
                 Ps[a, b] = Pc[a, b]
         gated_k[k] = g
         was_reset[k] = bad
@@ -220,13 +216,13 @@ def _ingest_row(
 def _scratch(K):
     """The work arrays of `_ingest_row` (one set per kernel call)."""
     return (
-        np.empty(8),
-        np.empty(10),
-        np.empty(10),
-        np.empty(10),
-        np.empty((10, 10)),
-        np.empty((10, 10)),
-        np.empty((10, 10)),
+        np.empty(L.N_OWN_MEAS),
+        np.empty(L.N_STATE),
+        np.empty(L.N_STATE),
+        np.empty(L.N_STATE),
+        np.empty((L.N_STATE, L.N_STATE)),
+        np.empty((L.N_STATE, L.N_STATE)),
+        np.empty((L.N_STATE, L.N_STATE)),
         np.empty(K),
         np.empty(K, dtype=np.bool_),
         np.empty(K, dtype=np.int64),
@@ -241,9 +237,8 @@ def ingest(
     received, seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
     accepted, ignored, created, n_gated, reset,
 ):  # fmt: skip
-    """`brain.ingest` for every drone and slot (see there); `pars` holds the scalars:
-    [timeout, init distance (NaN: measured), position var, diagonal, gate (inf: none),
-    hypothesis memory, RSSI Pn, gamma, var, UWB var]. With `turning` the filters predict with
+    """`brain.ingest` for every drone and slot (see there); `pars` holds the scalars named
+    `layout.IN_*`. With `turning` the filters predict with
     the own yaw rate `o_rate` (`models.TurningProcessModel`); else `o_rate` is not read."""
     n_slots = active.shape[0] // o_vx.shape[0]
     z, xp, xc, u, Pc, F, A, score, was_reset, gated_k = _scratch(K)
@@ -383,11 +378,12 @@ def decide(
     cmd, rule, new_dir, n_rej, wall_d, in_cones, rel_pos, rng_out, axis, alpha,
 ):  # fmt: skip
     """`brain.decide_step` with the "paper" or (`combined`) the "combined" policy for every
-    drone; `pars`: [timeout, radius, eps, kappa, avoidance, v_nominal, d_safe, max command
-    speed, max escape speed]; `margin` (per slot, m) widens each cone as if the two radii
-    were that much larger (eq. 12: 2r + margin; zeros: the paper's cones)."""
-    timeout, radius, eps, kappa = pars[0], pars[1], pars[2], pars[3]
-    avoid, v_nom, d_safe, limit, max_esc = pars[4] > 0, pars[5], pars[6], pars[7], pars[8]
+    drone; `pars` holds the scalars named `layout.DE_*`; `margin` (per slot, m) widens each
+    cone as if the two radii were that much larger (eq. 12: 2r + margin; zeros: the paper's
+    cones)."""
+    timeout, radius, eps = pars[L.DE_TIMEOUT], pars[L.DE_RADIUS], pars[L.DE_EPSILON]
+    kappa, avoid, v_nom = pars[L.DE_KAPPA], pars[L.DE_AVOIDANCE] > 0, pars[L.DE_V_NOMINAL]
+    d_safe, limit, max_esc = pars[L.DE_D_SAFE], pars[L.DE_MAX_COMMAND], pars[L.DE_MAX_ESCAPE]
     n_drones = o_vx.shape[0]
     n_slots = active.shape[0] // n_drones
     n_s = active.shape[0]
@@ -503,31 +499,30 @@ def step_one(
     order, decide; the state arrays are updated in place. Few arguments: each costs the call
     a fraction of a microsecond.
 
-    `cf` packs the constants: ingest `pars` (10, see `ingest`), decision `pars` (9, see
-    `decide`), own-state noise (8), Q (10), arena centre (2), then the hypotheses' turns, the
-    escape speeds and the cos and sin of the search's turns (sizes in `opts`); `edges` (2, E,
-    2) = the arena's vertices and inward normals. `opts` = [K, one_metre, turning, combined,
-    n turns, n speeds, n headings]. `inp` = [vx, vy, yaw, height, north, east, yaw rate, t].
-    `rec` (R, 9) = [slot, seq, vx, vy, yaw, height, rx time, RSSI, range] (NaN: not measured),
-    in the order to ingest them: one by one in time order is `Brain`'s rounds (at most one per
-    slot each, oldest first), as slots do not interact in the ingest. Out: `out_slot` (S, 8) =
-    [rel_pos x, y, range, bearing, alpha, rel_vel x, y, last rx]; `out_f` = [cmd x, y, wall
-    distance]; `out_i` = [rule, rejected, in cones, accepted, ignored, gated, reset]; `out_b`
-    (2, S) = [created, freed]."""
-    K, one_metre, turning, combined = opts[0], opts[1] != 0, opts[2] != 0, opts[3] != 0
-    nt, n_sched, m = opts[4], opts[5], opts[6]
-    pars, dpars, own_var, q, centre = cf[0:10], cf[10:19], cf[19:27], cf[27:37], cf[37:39]
-    o = 39
+    Every index of `cf` (the packed constants), `opts`, `inp` (own state and time), `rec`
+    (R, N_RX: the receptions in the order to ingest them: one by one in time order is `Brain`'s
+    rounds, as slots do not interact in the ingest) and the outputs `out_slot` (S, N_SLOT_OUT),
+    `out_f`, `out_i`, `out_b` (2, S) is named in `layout`; `edges` (2, E, 2) = the arena's
+    vertices and inward normals."""
+    K, one_metre = opts[L.OP_K], opts[L.OP_ONE_METRE] != 0
+    turning, combined = opts[L.OP_TURNING] != 0, opts[L.OP_COMBINED] != 0
+    nt, n_sched, m = opts[L.OP_N_TURNS], opts[L.OP_N_SPEEDS], opts[L.OP_N_HEADINGS]
+    pars = cf[L.CF_INGEST : L.CF_INGEST + L.N_INGEST]
+    dpars = cf[L.CF_DECIDE : L.CF_DECIDE + L.N_DECIDE]
+    own_var = cf[L.CF_OWN_VAR : L.CF_OWN_VAR + L.N_OWN_MEAS]
+    q = cf[L.CF_Q : L.CF_Q + L.N_STATE]
+    centre = cf[L.CF_CENTRE : L.CF_CENTRE + 2]
+    o = L.CF_TAIL
     turns = cf[o : o + nt]
     o += nt
     sched = cf[o : o + n_sched]
     o += n_sched
     turn_c = cf[o : o + m]
     turn_s = cf[o + m : o + 2 * m]
-    t_s = inp[7]
-    timeout = pars[0]
+    t_s = inp[L.OWN_T]
+    timeout = pars[L.IN_TIMEOUT]
     n_s = active.shape[0]
-    created, freed = out_b[0], out_b[1]
+    created, freed = out_b[L.OB_CREATED], out_b[L.OB_FREED]
     for s in range(n_s):  # expire
         created[s] = False
         freed[s] = active[s] and (t_s - last_rx[s]) > timeout
@@ -536,13 +531,15 @@ def step_one(
     z, xp, xc, u, Pc, F, A, score, was_reset, gated_k = _scratch(K)
     n_acc = n_ign = n_gated = n_reset = 0
     for r in range(rec.shape[0]):
-        row = int(rec[r, 0])
+        row = int(rec[r, L.RX_SLOT])
         status, g, bad = _ingest_row(
             pars, own_var, q, centre, K, one_metre, turns, turning,
             x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
-            0, row, inp[0], inp[1], inp[2], inp[3], inp[4], inp[5], inp[6],
-            np.int64(rec[r, 1]), rec[r, 2], rec[r, 3], rec[r, 4], rec[r, 5], rec[r, 6],
-            rec[r, 7], rec[r, 8], z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
+            0, row, inp[L.OWN_VX], inp[L.OWN_VY], inp[L.OWN_YAW], inp[L.OWN_HEIGHT],
+            inp[L.OWN_NORTH], inp[L.OWN_EAST], inp[L.OWN_YAW_RATE],
+            np.int64(rec[r, L.RX_SEQ]), rec[r, L.RX_VX], rec[r, L.RX_VY], rec[r, L.RX_YAW],
+            rec[r, L.RX_HEIGHT], rec[r, L.RX_TIME], rec[r, L.RX_RSSI], rec[r, L.RX_RANGE],
+            z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
         )  # fmt: skip
         if status == 0:
             n_ign += 1
@@ -563,14 +560,20 @@ def step_one(
     decide(
         dpars, edges[0], edges[1], centre, sched, turn_c, turn_s, t_s, combined,
         x, active, last_rx, direction_ne, margin,
-        inp[0:1], inp[1:2], inp[2:3], inp[4:5], inp[5:6],
-        cmd, rule, direction_ne, n_rej, out_f[2:3], in_c, rel_pos, rng, axis, alpha,
+        inp[L.OWN_VX : L.OWN_VX + 1], inp[L.OWN_VY : L.OWN_VY + 1],
+        inp[L.OWN_YAW : L.OWN_YAW + 1], inp[L.OWN_NORTH : L.OWN_NORTH + 1],
+        inp[L.OWN_EAST : L.OWN_EAST + 1],
+        cmd, rule, direction_ne, n_rej, out_f[L.OF_WALL_DISTANCE : L.OF_WALL_DISTANCE + 1], in_c,
+        rel_pos, rng, axis, alpha,
     )  # fmt: skip
     for s in range(n_s):
-        out_slot[s, 0], out_slot[s, 1] = rel_pos[s, 0], rel_pos[s, 1]
-        out_slot[s, 2], out_slot[s, 3], out_slot[s, 4] = rng[s], axis[s], alpha[s]
-        out_slot[s, 5], out_slot[s, 6] = x[s, VX_JRI], x[s, VY_JRI]
-        out_slot[s, 7] = last_rx[s]
-    out_f[0], out_f[1] = cmd[0, 0], cmd[0, 1]
-    out_i[0], out_i[1], out_i[2] = rule[0], n_rej[0], 1 if in_c[0] else 0
-    out_i[3], out_i[4], out_i[5], out_i[6] = n_acc, n_ign, n_gated, n_reset
+        out_slot[s, L.SL_REL_X], out_slot[s, L.SL_REL_Y] = rel_pos[s, 0], rel_pos[s, 1]
+        out_slot[s, L.SL_RANGE], out_slot[s, L.SL_BEARING] = rng[s], axis[s]
+        out_slot[s, L.SL_ALPHA] = alpha[s]
+        out_slot[s, L.SL_VEL_X], out_slot[s, L.SL_VEL_Y] = x[s, VX_JRI], x[s, VY_JRI]
+        out_slot[s, L.SL_LAST_RX] = last_rx[s]
+    out_f[L.OF_CMD_X], out_f[L.OF_CMD_Y] = cmd[0, 0], cmd[0, 1]
+    out_i[L.OI_RULE], out_i[L.OI_REJECTED] = rule[0], n_rej[0]
+    out_i[L.OI_IN_CONES] = 1 if in_c[0] else 0
+    out_i[L.OI_ACCEPTED], out_i[L.OI_IGNORED] = n_acc, n_ign
+    out_i[L.OI_GATED], out_i[L.OI_RESET] = n_gated, n_reset

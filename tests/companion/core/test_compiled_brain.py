@@ -31,7 +31,8 @@ from companion.core.task import Arena, TaskParams
 from companion.core.types import NeighbourMessage, OwnState, Reception
 
 pytestmark = pytest.mark.skipif(
-    not compiled.AVAILABLE, reason=f"compiled kernels unavailable: {compiled.UNAVAILABLE_REASON}"
+    not compiled.available(),
+    reason=f"compiled kernels unavailable: {compiled.unavailable_reason()}",
 )
 BASE = BrainParams(task=TaskParams(arena=Arena.square(4.0)))
 VARIANTS = {
@@ -114,7 +115,10 @@ def _compare_states(a, b):
 @pytest.mark.parametrize("seed", [1, 2])
 def test_single_brain_compiled_equals_numpy(variant, seed):
     params = VARIANTS[variant]
-    fast, ref = Brain(params, 0), Brain(params, 0)
+    fast = Brain(params, 0)
+    with compiled.use_numpy():
+        ref = Brain(params, 0)
+    assert (fast.backend.name, ref.backend.name) == ("numba", "numpy")
     rules = set()
     n_ties = n_compared = 0
     rates = np.random.default_rng(seed).normal(0.0, 0.6, 1000)
@@ -178,7 +182,9 @@ def _tied_picks(fast, ref) -> bool:
 
 
 def test_independent_paper_runs_agree_to_rounding():
-    fast, ref = Brain(BASE, 0), Brain(BASE, 0)
+    fast = Brain(BASE, 0)
+    with compiled.use_numpy():
+        ref = Brain(BASE, 0)
     worst = 0.0
     for t, own, recs in _encounter(11):
         cmd, _ = fast.step(t, own, recs)
@@ -208,7 +214,10 @@ def test_batched_brain_compiled_equals_numpy(variant):
     params = BATCH_VARIANTS[variant]
     rng = np.random.default_rng(8)
     r, n = 6, 4
-    fast, ref = BatchBrain(params, (r, n), n), BatchBrain(params, (r, n), n)
+    fast = BatchBrain(params, (r, n), n)
+    with compiled.use_numpy():
+        ref = BatchBrain(params, (r, n), n)
+    assert (fast.backend.name, ref.backend.name) == ("numba", "numpy")
     rules = set()
     for k in range(60):
         pos = rng.uniform(0.0, 4.0, (r, n, 2))
@@ -261,8 +270,7 @@ def test_turning_prediction_is_used_and_differs_from_eq_4():
 def test_cone_margin_widens_each_cone_as_a_larger_radius(policy):
     """The compiled decision's per-neighbour margin is added to 2r in eq. 12: a margin m is
     the numpy reference with the radius r + m / 2 (epsilon given, so it does not move)."""
-    from companion.core.brain import decide_step, initial_state
-    from companion.core.compiled import brain_glue
+    from companion.core.brain import decide_step, initial_state, select_backend
     from companion.core.cones import ConeParams, expansion_angle_rad
 
     cones = ConeParams(radius_m=0.1, epsilon_alpha_m=0.4)
@@ -276,13 +284,14 @@ def test_cone_margin_widens_each_cone_as_a_larger_radius(policy):
     pos = rng.uniform(0.0, 4.0, (r, 2))
     own = OwnArrays(*rng.normal(0, 0.4, (2, r)), rng.uniform(-3, 3, r), np.ones(r), *pos.T)
     per_slot = rng.uniform(0.0, 0.6, (r, s))
-    _, _, _, info = brain_glue.decide_step(params, state, 0.1, own, cone_margin_m=per_slot)
+    kernels = select_backend(params)
+    _, _, _, info = kernels.kernel_decide(state, 0.1, own, cone_margin_m=per_slot)
     for m in (0.0, 0.3):
         wide = replace(params, cones=replace(cones, radius_m=0.1 + m / 2))
         with compiled.use_numpy():
             st_ref, cmd_ref, rule_ref, info_ref = decide_step(wide, state, 0.1, own)
-        st, cmd, rule, info_m = brain_glue.decide_step(
-            params, state, 0.1, own, cone_margin_m=np.full((r, s), m)
+        st, cmd, rule, info_m = kernels.kernel_decide(
+            state, 0.1, own, cone_margin_m=np.full((r, s), m)
         )
         np.testing.assert_array_equal(rule, rule_ref)
         np.testing.assert_allclose(cmd, cmd_ref, rtol=0, atol=1e-9)
@@ -305,8 +314,10 @@ def test_models_the_kernels_do_not_know_take_the_numpy_path():
             return lin._replace(h=lin.h + 6.0)
 
     params = replace(BASE, models=Models(rssi=Louder()))
-    assert brain_glue.supported(BASE) and not brain_glue.supported(params)
-    fast, ref = Brain(params, 0), Brain(params, 0)
+    assert brain_glue.support(BASE).ingest and not brain_glue.support(params).ingest
+    fast = Brain(params, 0)
+    with compiled.use_numpy():
+        ref = Brain(params, 0)
     for t, own, recs in _encounter(4, steps=30):
         ref.state, ref._slot_of = fast.state, dict(fast._slot_of)
         cmd, _ = fast.step(t, own, recs)

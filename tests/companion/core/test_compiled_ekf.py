@@ -8,6 +8,7 @@ must agree to 1e-9, gate counts and health verdicts exactly.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -18,11 +19,13 @@ import pytest
 
 from companion.core import compiled, ekf
 from companion.core.models import OwnStateModel, ProcessModel, RssiModel, UwbRangeModel
+from companion.warmup import select_cache_dir
 from tests.companion.core.test_ekf import _random_step_inputs, _random_truth
 
 OWN, RSSI, UWB, PROC = OwnStateModel(), RssiModel(), UwbRangeModel(), ProcessModel()
 needs_numba = pytest.mark.skipif(
-    not compiled.AVAILABLE, reason=f"compiled kernels unavailable: {compiled.UNAVAILABLE_REASON}"
+    not compiled.available(),
+    reason=f"compiled kernels unavailable: {compiled.unavailable_reason()}",
 )
 REPO = Path(__file__).resolve().parents[3]
 
@@ -141,7 +144,8 @@ m = Models()
 x, P = ekf.initial_state(np.zeros((3, 8)), m.own)
 r = ekf.step(x, P, 0.2, [ekf.Observation(m.own, np.ones((3, 8)))], m.process)
 assert np.isfinite(r.x).all()
-print("enabled", compiled.enabled(), "warmed", compiled.warm_up())
+from companion.warmup import warm_up
+print("enabled", compiled.enabled(), "warmed", warm_up().backend == "compiled")
 """
 
 
@@ -166,13 +170,13 @@ def test_numba_that_cannot_import_falls_back_with_one_warning(tmp_path):
 def test_cache_dir_falls_back_to_the_user_cache_when_the_package_dir_is_not_writable(tmp_path):
     writable = tmp_path / "pkg"
     writable.mkdir()
-    assert compiled.select_cache_dir(writable, {}) is None
-    assert compiled.select_cache_dir(writable, {"NUMBA_CACHE_DIR": "/x"}) is None
+    assert select_cache_dir(writable, {}) is None
+    assert select_cache_dir(writable, {"NUMBA_CACHE_DIR": "/x"}) is None
     a_file = tmp_path / "not_a_dir"
     a_file.write_text("")  # nothing can be created below a file, not even by root
     env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
-    assert compiled.select_cache_dir(a_file, env) == str(tmp_path / "cache" / "swarmlink" / "numba")
-    assert compiled.select_cache_dir(a_file, {"NUMBA_CACHE_DIR": "/given"}) is None
+    assert select_cache_dir(a_file, env) == str(tmp_path / "cache" / "swarmlink" / "numba")
+    assert select_cache_dir(a_file, {"NUMBA_CACHE_DIR": "/given"}) is None
 
 
 def test_fly_warm_up_fills_the_cache_and_says_how_long_it_took():
@@ -184,7 +188,7 @@ def test_fly_warm_up_fills_the_cache_and_says_how_long_it_took():
         timeout=300,
     )
     assert out.returncode == 0, out.stderr
-    backend = "compiled" if compiled.AVAILABLE else "numpy"
+    backend = "compiled" if compiled.available() else "numpy"
     assert out.stdout.startswith(f"warm-up: {backend} core ready in "), out.stdout
 
 
@@ -192,9 +196,11 @@ def test_the_warm_core_does_not_put_scipy_on_the_daemon_import_path():
     code = (
         "import sys\n"
         "from companion.core import compiled\n"
-        "compiled.warm_up()\n"
+        "from companion.warmup import warm_up\n"
+        "warm_up()\n"
         "print('scipy' in sys.modules, 'matplotlib' in sys.modules, compiled.enabled())\n"
     )
     out = _child(code, {}, [])
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["False", "False", str(compiled.AVAILABLE)]
+    numba_here = importlib.util.find_spec("numba") is not None  # the child unsets NO_NUMBA
+    assert out.stdout.split() == ["False", "False", str(numba_here)]

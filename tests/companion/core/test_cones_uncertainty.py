@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from companion.core import compiled
-from companion.core.brain import BrainParams, OwnArrays, decide_step, initial_state
+from companion.core.brain import (
+    BrainParams,
+    OwnArrays,
+    decide_step,
+    initial_state,
+    select_backend,
+)
 from companion.core.cones import (
     ConeParams,
     build_cones,
@@ -97,9 +103,11 @@ def test_the_brain_widens_the_cone_of_an_uncertain_neighbour(numpy_only):
     wide = dataclasses.replace(base, cones=dataclasses.replace(base.cones, uncertainty_sigmas=2.0))
     ctx = compiled.use_numpy() if numpy_only else _nothing()
     with ctx:
-        _, _, _, paper = decide_step(base, _one_neighbour_state(0.5), 0.0, OWN)
-        _, _, _, certain = decide_step(wide, _one_neighbour_state(0.0), 0.0, OWN)
-        _, _, _, unsure = decide_step(wide, _one_neighbour_state(0.5), 0.0, OWN)
+        plain, widened = select_backend(base), select_backend(wide)
+    _, _, _, paper = plain.decide(_one_neighbour_state(0.5), 0.0, OWN)
+    _, _, _, certain = widened.decide(_one_neighbour_state(0.0), 0.0, OWN)
+    _, _, _, unsure = widened.decide(_one_neighbour_state(0.5), 0.0, OWN)
+    assert widened.name == ("numpy" if numpy_only or not compiled.available() else "numba")
     assert certain["cone_alpha_rad"][0] == pytest.approx(paper["cone_alpha_rad"][0], abs=1e-12)
     rho = paper["range_m"][0]
     expected = expansion_angle_rad(rho, 0.25, base.epsilon_alpha_m, 1.0, 2.0 * 0.5)

@@ -24,8 +24,8 @@ def backend(request):
         with compiled.use_numpy():
             yield request.param
     else:
-        if not compiled.AVAILABLE:
-            pytest.skip(f"compiled kernels unavailable: {compiled.UNAVAILABLE_REASON}")
+        if not compiled.available():
+            pytest.skip(f"compiled kernels unavailable: {compiled.unavailable_reason()}")
         yield request.param
 
 

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from companion.core import ekf
-from companion.core.brain import BrainParams, _turning_predict
+from companion.core.brain import BrainParams
 from companion.core.models import Models
+from companion.core.reference import _turning_predict
 from companion.core.state import N_STATE
 from sitl_harness.batch.simulator import Cell, SimParams, simulate
 from sitl_harness.channel import ChannelParams
