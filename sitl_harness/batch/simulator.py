@@ -8,9 +8,9 @@ Every control tick (`control_dt_s`, 0.1 s = 10 Hz by default, the daemon's rate)
      sends on ticks k with k % P == j % P, P = message period / control period); the channel
      model (`sitl_harness.channel`) decides per link whether it is delivered, its RSSI/range and
      delay; delayed messages wait in a queue until their receive time;
-  3. every drone's decision comes from the batched Brain of `companion.core.brain` (N - 1 slots
-     per drone, neighbour j of drone i in slot j - (j > i)), given the own measurement and
-     what arrived;
+  3. every drone's decision comes from the cell's decider (`deciders.DECIDERS`: by default the
+     batched Brain of `companion.core.brain`, N - 1 slots per drone, `decision.SlotMap`), given
+     the own measurement and what arrived;
   4. the command (body frame) is turned into north-east with the same measured yaw, as the daemon
      does before sending LOCAL_NED setpoints, and the multicopter dynamics
      (`sitl_harness.dynamics`, "ardupilot" or "paper") fly it for one tick;
@@ -33,19 +33,30 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
-from companion.core.cones import ConeParams
-from companion.core.methods import DEFAULT_METHOD, method_overrides, with_method
-from companion.core.task import Arena, TaskParams
+from companion.core.methods import DEFAULT_METHOD, method_overrides
+from companion.warmup import prepare as prepare_compiled
 from ground.metrics import SquareArena, run_metrics, segment_min_distance_m
 from sitl_harness import dynamics, layouts
+from sitl_harness.batch.deciders import DECIDERS, BrainDecider, decider_for  # noqa: F401 (re-export)
+from sitl_harness.batch.decision import (
+    N_RX_FIELDS,
+    RX_RANGE,
+    RX_RSSI,
+    RX_SEQ,
+    RX_T,
+    RX_VX,
+    RX_VY,
+    RX_YAW,
+    RX_Z,
+    Decider,
+    Decision,
+    Tick,
+    brain_params,
+)
 from sitl_harness.channel import ChannelParams, LinkNoise, draw_link_noise, sample_links
 from sitl_harness.errors import ParameterError
 
 MAX_TEAM_SIZE = 32  #: largest team a cell may hold
-#: who decides in a cell: "brain" (estimates from the radio) or "oracle" (the same decision on
-#: true relative positions and velocities, `sitl_harness.batch.oracle`: the decision rule's limit)
-DECIDERS: tuple[str, ...] = ("brain", "oracle")
 NOISE_BLOCK_TICKS = 64  #: ticks of noise drawn per run at a time
 PROGRESS_EVERY_TICKS = 100  #: how often `simulate` reports its simulated time
 
@@ -121,11 +132,11 @@ class Cell:
     sim: SimParams = field(default_factory=SimParams)
     channel: ChannelParams = field(default_factory=ChannelParams)
     brain: dict[str, Any] = field(default_factory=dict)  #: method + BrainParams overrides
-    decider: str = "brain"  #: one of DECIDERS
+    decider: str = "brain"  #: a name in `deciders.DECIDERS`
 
     def __post_init__(self) -> None:
         if self.decider not in DECIDERS:
-            raise ParameterError(f"decider must be one of {DECIDERS}, got {self.decider!r}")
+            raise ParameterError(f"decider must be one of {tuple(DECIDERS)}, got {self.decider!r}")
         if not 1 <= self.team_size <= MAX_TEAM_SIZE:
             raise ParameterError(f"team_size={self.team_size} must be 1..{MAX_TEAM_SIZE}")
         if not (self.diameter_m > 0 and self.arena_side_m > 2 * self.sim.start_inset_m):
@@ -222,122 +233,147 @@ class _RunNoise:
         return self._own[k], LinkNoise(*(a[k] for a in self._link))
 
 
-#: fields of a delivered message per link (R, N_rx, N_tx, N_RX_FIELDS), as handed to deciders:
-#: the sender's measured body velocity, yaw and height, then RSSI, UWB range, receive time, seq
-RX_VX, RX_VY, RX_YAW, RX_Z, RX_RSSI, RX_RANGE, RX_T, RX_SEQ = range(8)
-N_RX_FIELDS = 8
-
-
-class Decision(NamedTuple):
-    """What the deciders return per tick, for the active runs."""
-
-    command_body_mps: NDArray[np.float64]  #: (R, N, 2)
-    rule: NDArray[np.int8]  #: (R, N) Rule codes
-    est_rel_body_m: NDArray[np.float64]  #: (R, N, N, 2) neighbour j in drone i's body frame
-    est_valid: NDArray[np.bool_]  #: (R, N, N) slot j of drone i holds an estimate
-
-
 def validate_brain_overrides(cell: Cell) -> None:
     """Build the cell's BrainParams once, so a bad `brain` key fails when a campaign loads."""
     brain_params(cell)
 
 
-def brain_params(cell: Cell) -> BrainParams:
-    """The Brain's parameters for a cell: paper defaults, the cell's arena and MAV radius (cones
-    use r = diameter / 2), then the cell's `brain` table: its `method` (`companion.core.methods`,
-    default "swarmlink"; "paper" flies the paper's method bit for bit) and its other keys as
-    explicit overrides on top (nested tables for nested groups, e.g.
-    `{"method": "paper", "task": {"policy": "combined"}, "cones": {"kappa_alpha": 2.0}}`). A
-    cell without avoidance also sets `task.avoidance = False` (no cones, no start weave)."""
-    base = BrainParams(
-        cones=ConeParams(radius_m=cell.diameter_m / 2),
-        task=TaskParams(arena=Arena.square(cell.arena_side_m)),
-        n_slots=cell.team_size,
-    )
-    if not isinstance(cell.brain, dict):
-        raise ParameterError(f"brain must be a table of parameters, got {cell.brain!r}")
-    values = dict(cell.brain)
-    method = values.pop("method", DEFAULT_METHOD)
-    try:
-        params = with_method(base, method, values, "brain")
-        if not cell.avoidance:  # hears nothing: the wall rule alone, no manoeuvre for estimates
-            params = dataclasses.replace(
-                params, task=dataclasses.replace(params.task, avoidance=False)
+RunDone = Callable[[int, dict[str, Any]], None]
+
+
+class _Recording:
+    """Every run's trajectory, estimates and rules, full size; a finished run is no longer
+    written, and its metrics are computed from what was."""
+
+    def __init__(self, cell: Cell, seeds: Sequence[int], with_series: bool) -> None:
+        sim, n, r = cell.sim, cell.team_size, len(seeds)
+        n_ticks, dt = sim.n_ticks, sim.control_dt_s
+        self.cell, self.seeds, self.with_series = cell, seeds, with_series
+        self.t = np.arange(n_ticks + 1) * dt
+        yaw0 = np.resize(np.asarray(sim.yaw_rad), n)
+        yaw_rate = np.resize(np.asarray(sim.yaw_rate_radps), n)
+        self.yaw = yaw0[None, :] + yaw_rate[None, :] * self.t[:, None]  # (T, N), every run's
+        self.pos = np.full((n_ticks + 1, r, n, 2), np.nan)
+        self.est = np.zeros((n_ticks + 1, r, n, n, 2), dtype=np.float32)
+        self.valid = np.zeros((n_ticks + 1, r, n, n), dtype=bool)
+        self.rule = np.zeros((n_ticks + 1, r, n), dtype=np.int8)
+        self.results: list[dict[str, Any] | None] = [None] * r
+
+    def decision(self, tick: int, runs: NDArray[np.intp] | slice, out: Decision) -> None:
+        self.est[tick, runs] = out.est_rel_body_m
+        self.valid[tick, runs] = out.est_valid
+        self.rule[tick, runs] = out.rule
+
+    def finish(
+        self, runs: Iterable[int], last_tick: int, decided: int, on_run_done: RunDone | None
+    ) -> None:
+        """Metrics of runs ending at `last_tick`; the Brain decided on ticks [0, decided)."""
+        cell, sl = self.cell, slice(0, last_tick + 1)
+        for run in runs:
+            m = run_metrics(
+                self.t[sl],
+                self.pos[sl, run],
+                self.yaw[sl],
+                cell.diameter_m,
+                cell.arena,
+                self.est[sl, run] if cell.avoidance else None,
+                self.valid[sl, run] if cell.avoidance else None,
+                self.rule[:decided, run],
+                with_series=self.with_series,
             )
-        return params
-    except ValueError as exc:
-        raise ParameterError(str(exc)) from exc
+            m["seed"] = int(self.seeds[run])
+            m["sim_time_s"] = float(self.t[last_tick])
+            if self.with_series:
+                m["t_s"] = self.t[sl].tolist()
+                m["pos_ne_m"] = self.pos[sl, run].tolist()
+                m["yaw_rad"] = self.yaw[sl].tolist()
+            self.results[run] = m
+            if on_run_done is not None:
+                on_run_done(run, m)
 
 
-class BrainDecider:
-    """The batched Brain of companion.core.brain for R runs x N drones.
+class _Own(NamedTuple):
+    """Each drone's measurement of itself at one tick (R, N)."""
 
-    Each drone has N - 1 slots: neighbour j of drone i sits in slot j - (j > i), so no filter is
-    spent on a drone's own (never heard) slot; arrays are mapped to and from (R, N, N) here.
-    """
+    vx_body_mps: NDArray[np.float64]
+    vy_body_mps: NDArray[np.float64]
+    yaw_rad: NDArray[np.float64]
+    height_m: NDArray[np.float64]
+
+
+class _Radio:
+    """Who sends when, sequence numbers, the channel and the delay line of the active runs."""
 
     def __init__(self, cell: Cell, n_runs: int) -> None:
-        n = cell.team_size
-        self.n_slots = max(1, n - 1)
-        self.params = brain_params(cell)
-        if self.params.n_slots < self.n_slots:
-            raise ParameterError(f"brain.n_slots must be >= {self.n_slots} for {n} MAVs")
-        self.brain = BatchBrain(self.params, (n_runs, n), self.n_slots)
-        self.v_nominal_mps = self.params.task.v_nominal_mps
-        #: others[i] = the neighbours of drone i, in slot order
-        self._others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.intp)
-        if n == 1:
-            self._others = np.zeros((1, 1), dtype=np.intp)
-        self._rows = np.arange(n)[:, None]
-        #: the autopilots' yaw rates (exact, as a gyro's to ~0.01 rad/s), for `yaw_rate_model`
-        self._yaw_rate = np.resize(np.asarray(cell.sim.yaw_rate_radps), n)
+        sim, n = cell.sim, cell.team_size
+        self.cell, self.dt, self.p_msg = cell, sim.control_dt_s, sim.ticks_per_message
+        self.phase = np.arange(n) % self.p_msg
+        self.height = np.full(n, sim.height_m)
+        self.seq = np.zeros((n_runs, n))
+        max_delay = cell.channel.delay_s + cell.channel.delay_jitter_s
+        self.n_queue = int(math.ceil(max_delay / self.dt - 1e-9)) + 1 if max_delay > 0 else 0
+        self.q_valid = np.zeros((max(self.n_queue, 1), n_runs, n, n), dtype=bool)
+        self.q_fields = np.zeros((max(self.n_queue, 1), n_runs, n, n, N_RX_FIELDS))
 
     def drop(self, keep: NDArray[np.intp]) -> None:
-        self.brain.select(keep)
+        self.seq = self.seq[keep]
+        self.q_valid, self.q_fields = self.q_valid[:, keep], self.q_fields[:, keep]
 
-    def step(
-        self,
-        t_s: float,
-        vx_body_mps: NDArray[np.float64],
-        vy_body_mps: NDArray[np.float64],
-        yaw_rad: NDArray[np.float64],
-        height_m: NDArray[np.float64],
-        pos_ne_m: NDArray[np.float64],
-        received: NDArray[np.bool_],
-        rx: NDArray[np.float64],
-    ) -> Decision:
-        own = OwnArrays(
-            vx_body_mps, vy_body_mps, yaw_rad, height_m, pos_ne_m[..., 0], pos_ne_m[..., 1],
-            self._yaw_rate if self.params.yaw_rate_model else None,
-        )  # fmt: skip
-        rows, others = self._rows, self._others
-        got = received[:, rows, others]  # (R, N, S)
-        if received.shape[-1] == 1:
-            got = np.zeros_like(got)
-        f = rx[:, rows, others]  # (R, N, S, fields)
-        rec = ReceptionArrays(
-            received=got,
-            seq=f[..., RX_SEQ].astype(np.int64),
-            vx_body_mps=f[..., RX_VX],
-            vy_body_mps=f[..., RX_VY],
-            yaw_rad=f[..., RX_YAW],
-            height_m=f[..., RX_Z],
-            rx_time_s=f[..., RX_T],
-            rssi_dbm=f[..., RX_RSSI],
-            range_m=f[..., RX_RANGE],
-        )
-        out = self.brain.step(t_s, own, rec)
-        diag = out.diagnostics
-        r, n = received.shape[:2]
-        est = np.zeros((r, n, n, 2))
-        valid = np.zeros((r, n, n), dtype=bool)
-        if n > 1:
-            est[:, rows, others] = diag.rel_pos_body_m
-            valid[:, rows, others] = diag.active
-        return Decision(out.command_body_mps, out.rule, est, valid)
+    def transmit(
+        self, tick: int, t: float, own: _Own, pos: NDArray[np.float64], yaw: NDArray[np.float64],
+        link_noise: LinkNoise,
+    ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:  # fmt: skip
+        """This tick's transmissions through the channel and the delay line: what arrives."""
+        n_runs, n = pos.shape[:2]
+        if not self.cell.avoidance:
+            return np.zeros((n_runs, n, n), dtype=bool), np.zeros((n_runs, n, n, N_RX_FIELDS))
+        sending = self.phase == tick % self.p_msg  # (N_tx,)
+        self.seq[:, sending] += 1
+        link = sample_links(self.cell.channel, None, pos, self.height, yaw, noise=link_noise)
+        ok = link.delivered & sending
+        fields = np.empty((*ok.shape, N_RX_FIELDS))
+        fields[..., RX_VX] = own.vx_body_mps[:, None, :]
+        fields[..., RX_VY] = own.vy_body_mps[:, None, :]
+        fields[..., RX_YAW] = own.yaw_rad[:, None, :]
+        fields[..., RX_Z] = own.height_m[:, None, :]
+        fields[..., RX_RSSI] = link.rssi_dbm
+        fields[..., RX_RANGE] = link.range_m
+        fields[..., RX_T] = t + link.delay_s
+        fields[..., RX_SEQ] = self.seq[:, None, :]
+        if self.n_queue == 0:
+            return ok, fields
+        q_valid, q_fields, n_queue = self.q_valid, self.q_fields, self.n_queue
+        due_tick = np.ceil(fields[..., RX_T] / self.dt - 1e-9).astype(np.int64)
+        slot = due_tick % n_queue
+        for q in np.unique(slot[ok]):
+            put = ok & (slot == q)
+            q_valid[q] |= put
+            q_fields[q] = np.where(put[..., None], fields, q_fields[q])
+        due = tick % n_queue
+        received, rx = q_valid[due].copy(), q_fields[due].copy()
+        q_valid[due] = False
+        return received, rx
 
 
-RunDone = Callable[[int, dict[str, Any]], None]
+def _measure(
+    sim: SimParams, vel: NDArray[np.float64], yaw: NDArray[np.float64], noise: NDArray[np.float64]
+) -> _Own:
+    """Own-state measurement (what each drone knows and broadcasts): the true body velocity,
+    yaw and height plus Gaussian noise."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    vb_x = c * vel[..., 0] + s * vel[..., 1] + sim.sigma_v_mps * noise[..., 0]
+    vb_y = -s * vel[..., 0] + c * vel[..., 1] + sim.sigma_v_mps * noise[..., 1]
+    yaw_meas = yaw + sim.sigma_psi_rad * noise[..., 2]
+    h_meas = sim.height_m + sim.sigma_z_m * noise[..., 3]
+    return _Own(vb_x, vb_y, yaw_meas, h_meas)
+
+
+def _to_ne(cmd: NDArray[np.float64], yaw_meas: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Body-frame commands turned to north-east with the measured yaw, as the daemon does."""
+    c_m, s_m = np.cos(yaw_meas), np.sin(yaw_meas)
+    return np.stack(
+        [c_m * cmd[..., 0] - s_m * cmd[..., 1], s_m * cmd[..., 0] + c_m * cmd[..., 1]], axis=-1
+    )
 
 
 def simulate(
@@ -345,172 +381,75 @@ def simulate(
     seeds: Sequence[int],
     on_run_done: RunDone | None = None,
     with_series: bool = False,
-    decider_factory: Callable[[Cell, int], Any] | None = None,
+    decider_factory: Callable[[Cell, int], Decider] | None = None,
     on_tick: Callable[[float], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run `len(seeds)` independent runs of `cell` together; return their metrics in seed order.
 
+    Each tick is the module docstring's five steps: measure, transmit, decide, fly, contact.
     `on_run_done(index, metrics)` is called as soon as each run ends (collision or time limit),
     so a caller can store results while the rest of the batch is still flying. With
     `with_series`, metrics also carry the trajectories (`t_s`, `pos_ne_m`, `yaw_rad`) and per-pair
-    error series, for plots. `decider_factory(cell, n_runs)` replaces the Brain (for tools that
-    compare deciders); by default the cell's `decider` says who decides (`BrainDecider`, or
-    `OracleDecider` for "oracle"); a decider with an
-    `observe_truth(pos_ne_m, vel_ne_mps)` method is given the true state before every step
-    (`sitl_harness.batch.oracle`). `on_tick(t_s)` is called
-    every `PROGRESS_EVERY_TICKS` ticks, for progress displays.
+    error series, for plots. `decider_factory(cell, n_runs)` replaces the cell's decider (by
+    default the one its `decider` names in `deciders.DECIDERS`), for tools that compare
+    deciders. `on_tick(t_s)` is called every `PROGRESS_EVERY_TICKS` ticks, for progress displays.
     """
     r_total, n, sim = len(seeds), cell.team_size, cell.sim
     if r_total == 0:
         return []
-    dt, p_msg, n_ticks = sim.control_dt_s, sim.ticks_per_message, sim.n_ticks
-    arena = cell.arena
+    prepare_compiled()
+    dt, n_ticks = sim.control_dt_s, sim.n_ticks
     mc = dynamics.MulticopterParams(tau_s=sim.tau_s, max_accel_mps2=sim.max_accel_mps2)
     dyn = dynamics.Dynamics(sim.dynamics, paper=mc)  # type: ignore[arg-type]
-    if decider_factory is None and cell.decider == "oracle":
-        from sitl_harness.batch.oracle import OracleDecider  # imports this module
-
-        decider_factory = OracleDecider
-    decider = (decider_factory or BrainDecider)(cell, r_total)
-    observe_truth = getattr(decider, "observe_truth", None)
-
-    # state of the active runs; `active` maps batch rows to run indices
-    active = np.arange(r_total)
-    rows: NDArray[np.intp] | slice = slice(None)  # index of the active runs in the recordings
-    pos = np.broadcast_to(cell.start_positions_ne_m(), (r_total, n, 2)).copy()
-    centre_dir = arena.centre_ne_m - pos
-    centre_dir /= np.linalg.norm(centre_dir, axis=-1, keepdims=True)
-    vel = float(decider.v_nominal_mps) * centre_dir  # already flying towards the centre
-    dyn.start(pos, vel)
-    yaw0 = np.resize(np.asarray(sim.yaw_rad), n)
-    yaw_rate = np.resize(np.asarray(sim.yaw_rate_radps), n)
-    height = np.full(n, sim.height_m)
-    phase = np.arange(n) % p_msg
-    seq = np.zeros((r_total, n))
+    decider = decider_factory(cell, r_total) if decider_factory else decider_for(cell, r_total)
+    rec = _Recording(cell, seeds, with_series)
+    radio = _Radio(cell, r_total)
     noise = _RunNoise(seeds, n)
     iu, ju = np.triu_indices(n, 1)
 
-    max_delay = cell.channel.delay_s + cell.channel.delay_jitter_s
-    n_queue = int(math.ceil(max_delay / dt - 1e-9)) + 1 if max_delay > 0 else 0
-    q_valid = np.zeros((max(n_queue, 1), r_total, n, n), dtype=bool)
-    q_fields = np.zeros((max(n_queue, 1), r_total, n, n, N_RX_FIELDS))
-
-    # recordings, full size; finished runs are simply no longer written
-    t_rec = np.arange(n_ticks + 1) * dt
-    yaw_rec = yaw0[None, :] + yaw_rate[None, :] * t_rec[:, None]  # (T, N), same in every run
-    rec_pos = np.full((n_ticks + 1, r_total, n, 2), np.nan)
-    rec_est = np.zeros((n_ticks + 1, r_total, n, n, 2), dtype=np.float32)
-    rec_valid = np.zeros((n_ticks + 1, r_total, n, n), dtype=bool)
-    rec_rule = np.zeros((n_ticks + 1, r_total, n), dtype=np.int8)
-    results: list[dict[str, Any] | None] = [None] * r_total
-
-    def finish(batch_rows: Iterable[int], last_tick: int, decided: int) -> None:
-        """Metrics of runs ending at `last_tick`; the Brain decided on ticks [0, decided)."""
-        sl = slice(0, last_tick + 1)
-        for row in batch_rows:
-            run = int(active[row])
-            m = run_metrics(
-                t_rec[sl],
-                rec_pos[sl, run],
-                yaw_rec[sl],
-                cell.diameter_m,
-                arena,
-                rec_est[sl, run] if cell.avoidance else None,
-                rec_valid[sl, run] if cell.avoidance else None,
-                rec_rule[:decided, run],
-                with_series=with_series,
-            )
-            m["seed"] = int(seeds[run])
-            m["sim_time_s"] = float(t_rec[last_tick])
-            if with_series:
-                m["t_s"] = t_rec[sl].tolist()
-                m["pos_ne_m"] = rec_pos[sl, run].tolist()
-                m["yaw_rad"] = yaw_rec[sl].tolist()
-            results[run] = m
-            if on_run_done is not None:
-                on_run_done(run, m)
+    # state of the active runs; `active` maps batch rows to run indices
+    active = np.arange(r_total)
+    runs: NDArray[np.intp] | slice = slice(None)  # index of the active runs in the recordings
+    pos = np.broadcast_to(cell.start_positions_ne_m(), (r_total, n, 2)).copy()
+    centre_dir = cell.arena.centre_ne_m - pos
+    centre_dir /= np.linalg.norm(centre_dir, axis=-1, keepdims=True)
+    vel = float(decider.v_nominal_mps) * centre_dir  # already flying towards the centre
+    dyn.start(pos, vel)
 
     for tick in range(n_ticks + 1):
         t = tick * dt
         if on_tick is not None and tick % PROGRESS_EVERY_TICKS == 0:
             on_tick(t)
-        yaw = yaw_rec[tick]  # (N,)
+        yaw = rec.yaw[tick]  # (N,)
         own_noise, link_noise = noise.at(tick)
-        rec_pos[tick, rows] = pos
-
-        # 1. own-state measurement (what each drone knows and broadcasts)
-        c, s = np.cos(yaw), np.sin(yaw)
-        vb_x = c * vel[..., 0] + s * vel[..., 1] + sim.sigma_v_mps * own_noise[..., 0]
-        vb_y = -s * vel[..., 0] + c * vel[..., 1] + sim.sigma_v_mps * own_noise[..., 1]
-        yaw_meas = yaw + sim.sigma_psi_rad * own_noise[..., 2]
-        h_meas = height + sim.sigma_z_m * own_noise[..., 3]
-
-        # 2. this tick's transmissions through the channel (and the delay line)
-        if cell.avoidance:
-            sending = phase == tick % p_msg  # (N_tx,)
-            seq[:, sending] += 1
-            link = sample_links(cell.channel, None, pos, height, yaw, noise=link_noise)
-            ok = link.delivered & sending
-            fields = np.empty((*ok.shape, N_RX_FIELDS))
-            fields[..., RX_VX] = vb_x[:, None, :]
-            fields[..., RX_VY] = vb_y[:, None, :]
-            fields[..., RX_YAW] = yaw_meas[:, None, :]
-            fields[..., RX_Z] = h_meas[:, None, :]
-            fields[..., RX_RSSI] = link.rssi_dbm
-            fields[..., RX_RANGE] = link.range_m
-            fields[..., RX_T] = t + link.delay_s
-            fields[..., RX_SEQ] = seq[:, None, :]
-            if n_queue == 0:
-                received, rx = ok, fields
-            else:
-                due_tick = np.ceil(fields[..., RX_T] / dt - 1e-9).astype(np.int64)
-                slot = due_tick % n_queue
-                for q in np.unique(slot[ok]):
-                    put = ok & (slot == q)
-                    q_valid[q] |= put
-                    q_fields[q] = np.where(put[..., None], fields, q_fields[q])
-                due = tick % n_queue
-                received, rx = q_valid[due].copy(), q_fields[due].copy()
-                q_valid[due] = False
-        else:
-            received = np.zeros((active.size, n, n), dtype=bool)
-            rx = np.zeros((active.size, n, n, N_RX_FIELDS))
-
-        # 3. the Brain of every drone (a decider that wants the truth, e.g. the oracle, gets it)
-        if observe_truth is not None:
-            observe_truth(pos, vel)
-        out = decider.step(t, vb_x, vb_y, yaw_meas, h_meas, pos, received, rx)
-        rec_est[tick, rows] = out.est_rel_body_m
-        rec_valid[tick, rows] = out.est_valid
-        rec_rule[tick, rows] = out.rule
+        rec.pos[tick, runs] = pos
+        # 1. own-state measurement, 2. this tick's transmissions
+        own = _measure(sim, vel, yaw, own_noise)
+        received, rx = radio.transmit(tick, t, own, pos, yaw, link_noise)
+        # 3. every drone's decision
+        out = decider.step(Tick(t, *own, pos, vel, received, rx))
+        rec.decision(tick, runs, out)
         if tick == n_ticks:
-            finish(range(active.size), tick, tick + 1)
+            rec.finish(active.tolist(), tick, tick + 1, on_run_done)
             break
-
-        # 4. fly the command for one tick, converted with the measured yaw like the daemon does
-        c_m, s_m = np.cos(yaw_meas), np.sin(yaw_meas)
-        cmd = out.command_body_mps
-        cmd_ne = np.stack(
-            [c_m * cmd[..., 0] - s_m * cmd[..., 1], s_m * cmd[..., 0] + c_m * cmd[..., 1]], axis=-1
-        )
-        dyn.advance(cmd_ne, dt)
+        # 4. fly the command for one tick
+        dyn.advance(_to_ne(out.command_body_mps, own.yaw_rad), dt)
         new_pos, vel = dyn.pos_ne_m, dyn.vel_ne_mps
-
         # 5. contact anywhere along the step ends a run
         rel0, rel1 = pos[:, ju] - pos[:, iu], new_pos[:, ju] - new_pos[:, iu]
         hit = (segment_min_distance_m(rel0, rel1) < cell.diameter_m).any(axis=-1)
         pos = new_pos
         if hit.any():
             done = np.nonzero(hit)[0]
-            rec_pos[tick + 1, active[done]] = pos[done]
-            finish(done, tick + 1, tick + 1)
+            rec.pos[tick + 1, active[done]] = pos[done]
+            rec.finish(active[done].tolist(), tick + 1, tick + 1, on_run_done)
             keep = np.nonzero(~hit)[0]
             if keep.size == 0:
                 break
-            active, pos, vel, seq = active[keep], pos[keep], vel[keep], seq[keep]
-            q_valid, q_fields = q_valid[:, keep], q_fields[:, keep]
-            rows = active
+            active, pos, vel = active[keep], pos[keep], vel[keep]
+            runs = active
+            radio.drop(keep)
             noise.drop(keep)
             decider.drop(keep)
             dyn.select(keep)
-    return [r for r in results if r is not None]
+    return [r for r in rec.results if r is not None]
