@@ -576,7 +576,7 @@ class Daemon:
         if self._held_yaw_rad is None:
             self._held_yaw_rad = state.own.yaw_rad
         vx, vy, clamped = _clamp(command, self.cfg.safety.max_speed_mps)
-        # `frames.body_to_ne` of one vector, in floats (a dozen numpy calls cost ~10 us)
+        # `frames.body_to_ne` of one vector, in floats (numpy's per-call cost would dominate)
         c, s = math.cos(state.own.yaw_rad), math.sin(state.own.yaw_rad)
         vn, ve = c * vx - s * vy, s * vx + c * vy
         try:

@@ -5,8 +5,8 @@ scipy in; it runs before anything asks `companion.core.compiled` whether the ker
 used (the daemon, the CLI and the batch simulator call it at start; it is idempotent).
 `warm_up()` prepares, then calls every kernel once on tiny inputs through the public core
 functions, so that the daemon compiles (or loads) them before it arms; `swarmlink fly
---warm-up` does the same once at install time to fill the cache (a cold compile takes seconds,
-a warm cache well under one). File probes, environment variables and timing live here, not in
+--warm-up` does the same once at install time to fill the cache (a cold compile is slow, a
+warm cache fast). File probes, environment variables and timing live here, not in
 `companion.core`, which does no I/O and reads no clock.
 """
 
@@ -65,7 +65,7 @@ def _scipy_hidden() -> Iterator[None]:
 
     numba imports scipy (and scipy.linalg) only to check its version and to offer BLAS-backed
     `np.linalg`, which no kernel here uses; on a dev machine with the `sim` extra that would put
-    scipy on the daemon's import path (~15 MB, tens of ms). A process that has scipy already
+    scipy on the daemon's import path. A process that has scipy already
     (simulator, reports) is left as it is. Compiling or loading a kernel looks for scipy too.
     """
     if "scipy" in sys.modules:

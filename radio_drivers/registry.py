@@ -2,6 +2,8 @@
 
     zenoh:<swarm>/<node>[?connect=<endpoint>[,<endpoint>...]]   radio_drivers/zenoh.py
     mem:<medium>/<address>                                      radio_drivers/memory.py (tests)
+    ble:<bumble transport>[?company=..&interval_ms=..&address=..] radio_drivers/ble.py
+    uwb-linktrack:<serial port>[,<baud>]                        radio_drivers/uwb_linktrack.py
 
 Each driver documents the grammar of its body. Add a medium with one line in `DRIVERS`.
 """

@@ -7,9 +7,9 @@ campaign file, the brain's pieces added to the paper's method unless it names a 
 exact 95% Poisson interval (`sitl_harness.batch.report.collision_rate`, as in `campaign report`),
 mean flight time and the mean bearing RMSE of the estimates.
 
-Usage (the issue's set-up: config 11, 3 MAVs, 120 s, seeds 101-140, start yaws 0, 1, 2 rad):
+Usage (config 11, 3 MAVs, 120 s, seeds 101-140, start yaws 0, 1, 2 rad):
   .venv/bin/python scripts/avoidance_table.py --preset dynamics
-  .venv/bin/python scripts/avoidance_table.py --preset policy     # issue 14's pieces, 120 s
+  .venv/bin/python scripts/avoidance_table.py --preset policy     # the pieces beyond the paper
   .venv/bin/python scripts/avoidance_table.py --preset turning    # the chosen one, turning
   .venv/bin/python scripts/avoidance_table.py --variants '{"a": {"channel": {"measure": "uwb"}}}'
 """
@@ -61,7 +61,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         for k in (1, 8)
         for dyn in ("paper", "ardupilot")
     },
-    # issue 14's pieces beyond the paper, one at a time on top of K = 8 + the combined rule
+    # the pieces beyond the paper, one at a time on top of K = 8 + the combined rule
     "policy": {
         f"{radio} {name}": {"channel": UWB if radio == "uwb" else {}, "brain": brain}
         for radio in ("rssi", "uwb")

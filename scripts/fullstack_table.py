@@ -9,7 +9,7 @@ rate and the Brain step time (the /command records' `step_s`). A run whose metri
 is not flown again (re-run the command to resume). Larger teams get an arena that keeps the
 3-drone density (side 4 m * sqrt(N / 3), as configs/campaigns/teams.toml).
 
-Usage (the issue's target: 3 and 5 drones, 120 s, 10 seeds, the default method, RSSI):
+Usage (3 and 5 drones, 120 s, 10 seeds, the default method, RSSI):
   .venv/bin/python scripts/fullstack_table.py --out out/fullstack
   .venv/bin/python scripts/fullstack_table.py --out out/fullstack --radios rssi uwb
   .venv/bin/python scripts/fullstack_table.py --out out/fullstack-paper --method paper

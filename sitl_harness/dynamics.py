@@ -38,11 +38,6 @@ class MulticopterParams:
             raise ValueError(f"multicopter parameters must be positive: {self}")
 
 
-def _clip_norm(v: NDArray[np.float64], limit: float) -> NDArray[np.float64]:
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.where(norm > limit, v * (limit / np.maximum(norm, 1e-12)), v)
-
-
 def step(
     pos_ne_m: ArrayLike,
     vel_ne_mps: ArrayLike,

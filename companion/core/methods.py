@@ -22,11 +22,10 @@ __all__ = ["DEFAULT_METHOD", "METHODS", "method_overrides", "override", "with_me
 #: method name -> BrainParams overrides (keep each one literal, here only)
 METHODS: Mapping[str, Mapping[str, Any]] = {
     "paper": {},
-    # the ablation of configs/campaigns/ablation.toml (README "Results"): 8 hypotheses whose
-    # likelihoods fade over 30 s, a 4 s start weave at 0.4 rad/s, cones widened by 2 SD of the
-    # estimate, the prediction with the own yaw rate; the paper's rule (M1 over M2): the joint
-    # "combined" rule helps UWB with 3 MAVs (0 vs 8 % of 500 s runs) but costs RSSI (54 vs
-    # 32 %) and boxes teams of 5 in (UWB, 120 s: 100 % collided, the oracle too, vs 5 %)
+    # chosen by the ablation of configs/campaigns/ablation.toml (its results are in the docs):
+    # 8 hypotheses whose likelihoods fade over 30 s, a 4 s start weave at 0.4 rad/s, cones
+    # widened by 2 SD of the estimate, the prediction with the own yaw rate; the paper's rule
+    # (M1 over M2), not the joint "combined" one
     "swarmlink": {
         "hypotheses": 8,
         "hypothesis_memory_s": 30.0,

@@ -5,7 +5,7 @@ RSSI or a range no radio measures, is refused before the Brain sees it, and the 
 returned for counting. The checks are pure numpy on any leading batch shape (one code per
 element, 0 = plausible), with scalar helpers for the daemon (`own_state_problem`,
 `message_problem`, `measurement_problem`) that run the same checks on Python floats: one
-sample at a time, numpy's per-call overhead (a hundred calls, ~0.1 ms) would dominate.
+sample at a time, numpy's per-call overhead would dominate.
 """
 
 from __future__ import annotations

@@ -15,5 +15,3 @@ X, Y, VX_I, VY_I, VX_JRI, VY_JRI, PSI_J, PSI_I, Z_J, Z_I = range(N_STATE)
 #: rows of the own-state measurement vector
 M_VX_I, M_VY_I, M_VX_J, M_VY_J, M_PSI_J, M_PSI_I, M_Z_J, M_Z_I = range(8)
 N_OWN_MEAS = 8
-
-STATE_NAMES = ("x_ji", "y_ji", "vx_i", "vy_i", "vx_jRi", "vy_jRi", "psi_j", "psi_i", "z_j", "z_i")

@@ -47,7 +47,7 @@ __all__ = [
     "split_batches",
 ]
 
-#: the work one task should carry (seconds on one core): long enough to hide the ~10 ms a task
+#: the work one task should carry (seconds on one core): long enough to hide what a task
 #: costs the scheduler, short enough that a lost worker loses little and the load balances
 TARGET_TASK_S = 2.0
 #: CPU time measured on a 2-core x86 machine (December 2026): per 0.1 s tick, a batch costs about

@@ -373,7 +373,7 @@ def _bound_ratios(out: Path, summary: list[dict[str, Any]]) -> Path | None:
         ]
         ax.bar(xs, [by_cell[c] for c in cells if c in by_cell], width, label=v)
     ax.axhline(1.0, color="k", lw=0.8)
-    ax.axhline(1.5, color="k", lw=0.8, ls="--", label="1.5x (the issue's target)")
+    ax.axhline(1.5, color="k", lw=0.8, ls="--", label="1.5x")
     ax.set_xticks(range(len(cells)), [f"config {c}, {m} MAVs" for c, m in cells], fontsize=8)
     ax.set_ylabel("localization RMSE / PCRB")
     ax.set_title("Localization error over the posterior Cramer-Rao bound, after convergence")
