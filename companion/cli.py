@@ -58,6 +58,19 @@ def _load(path: Path):
         return None
 
 
+def in_force_table(cfg) -> str:
+    """Every value the daemon will use, one `key = value  (where from)` line each: the file,
+    the method (`task.method`'s, named) or the default."""
+    from pathlib import PurePath
+
+    lines = []
+    for s in cfg.settings():
+        value = str(s.value) if isinstance(s.value, PurePath) else repr(s.value)
+        where = f"method {cfg.task.method}" if s.source == "method" else s.source
+        lines.append(f"  {s.key} = {value}  ({where})")
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     """Validate the configuration, then (for `fly`) run the daemon until a signal."""
     if args._command == "fly" and args.warm_up:
@@ -87,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
             f"{cfg.autopilot.connection} ({cfg.autopilot.backend}), radio {cfg.radio_spec}, "
             f"{'keyed' if cfg.key_file else 'UNAUTHENTICATED'}, log {cfg.log.path}"
         )
+        print(in_force_table(cfg))
         return 0
     from companion.daemon import main as daemon_main
 

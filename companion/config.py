@@ -10,10 +10,11 @@ Relative paths in a file (key file, flight log) are taken relative to that file'
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, NamedTuple, TypeVar
 
 from pydantic import (
     BaseModel,
@@ -25,7 +26,8 @@ from pydantic import (
 )
 
 from companion import configfile
-from companion.core.methods import DEFAULT_METHOD, METHODS, method_overrides
+from companion.core.brain import BrainParams
+from companion.core.methods import DEFAULT_METHOD, method_overrides
 from companion.core.sanity import SanityLimits
 from companion.errors import ConfigError
 from companion.keys import load_swarm_keys
@@ -43,6 +45,7 @@ __all__ = [
     "RatesConfig",
     "SafetyConfig",
     "SanityConfig",
+    "Setting",
     "TaskConfig",
     "drone_config",
     "load_config",
@@ -66,6 +69,23 @@ def _in_file_dir(path: Path, info: ValidationInfo) -> Path:
     `base_dir` of the validation context), an absolute one as it is."""
     base = (info.context or {}).get("base_dir")
     return path if path.is_absolute() or base is None else Path(base) / path
+
+
+_PAPER = BrainParams()  #: the paper's method: the defaults of every key that sets the Brain
+
+
+def _brain_value(params: Any, path: str) -> Any:
+    """The BrainParams field at a dotted path (`"models.rssi.pn_dbm"`)."""
+    for name in path.split("."):
+        params = getattr(params, name)
+    return params
+
+
+def _brain_key(path: str, **constraints: Any) -> Any:
+    """A config key that sets the BrainParams field at `path`: its default is that field's
+    (so the two cannot disagree) and it is found by `brain_paths` (no table to keep)."""
+    default = _brain_value(_PAPER, path)
+    return Field(default, json_schema_extra={"brain": path}, **constraints)
 
 
 def _accepted(value: _T, check: Callable[[_T], object], error: type[Exception]) -> _T:
@@ -172,7 +192,9 @@ class RatesConfig(_Section):
 class SafetyConfig(_Section):
     """Limits the daemon enforces whatever the Brain says."""
 
-    max_speed_mps: float = Field(2.0, gt=0, le=15, description="horizontal setpoint clamp")
+    max_speed_mps: float = _brain_key(
+        "max_command_speed_mps", gt=0, le=15, description="horizontal setpoint clamp"
+    )
     stale_state_s: float = Field(
         0.5, gt=0, le=5, description="own state older than this: stop commanding"
     )
@@ -257,47 +279,56 @@ class EkfConfig(_Section):
     """Relative-localization filter (paper sec. 3.3, eq. 3, 6, 7); defaults are the paper's.
 
     As in [cones] and [task]: a key the file leaves unset takes the value of `task.method`
-    where the method sets it (`companion.core.methods`), the paper's value below otherwise; a
-    key set in the file always wins over the method.
+    where the method sets it (`companion.core.methods`), the paper's (`BrainParams`'s) value
+    otherwise; a key set in the file always wins over the method.
     """
 
-    rssi_at_1m_dbm: float = Field(-63.0, ge=-120, le=20, description="P_n of eq. 3")
-    path_loss_exponent: float = Field(2.0, ge=1.0, le=8.0, description="gamma_l of eq. 3")
-    sigma_rssi_db: float = Field(5.0, gt=0, le=30)
-    sigma_range_m: float = Field(0.1, gt=0, le=10, description="UWB range noise")
-    sigma_velocity_mps: float = Field(0.2, gt=0, le=5)
-    sigma_yaw_rad: float = Field(0.2, gt=0, le=math.pi)
-    sigma_height_m: float = Field(0.2, gt=0, le=10)
-    q_position: float = Field(0.1, gt=0, le=10, description="sigma_Qp of eq. 7")
-    q_velocity: float = Field(0.5, gt=0, le=10)
-    q_yaw: float = Field(0.5, gt=0, le=10)
-    q_height: float = Field(0.5, gt=0, le=10)
-    neighbour_timeout_s: float = Field(
-        2.0, gt=0, le=60, description="a neighbour silent this long is forgotten"
+    rssi_at_1m_dbm: float = _brain_key(
+        "models.rssi.pn_dbm", ge=-120, le=20, description="P_n of eq. 3"
     )
-    max_neighbours: int = Field(16, ge=1, le=256, description="filter slots")
-    init_guess: Literal["flight_direction", "one_metre"] = Field(
-        "flight_direction", description="where a new neighbour's filter starts"
+    path_loss_exponent: float = _brain_key(
+        "models.rssi.gamma", ge=1.0, le=8.0, description="gamma_l of eq. 3"
     )
-    init_distance_m: float | None = Field(
-        None, gt=0, le=1000, description="fixed first range guess (default: the measured one)"
+    sigma_rssi_db: float = _brain_key("models.rssi.sigma_dbm", gt=0, le=30)
+    sigma_range_m: float = _brain_key(
+        "models.uwb.sigma_m", gt=0, le=10, description="UWB range noise"
     )
-    init_position_sd_m: float = Field(5.0, gt=0, le=1000)
-    gate_chi2: float | None = Field(
-        None, gt=0, le=1000, description="range innovation gate (chi-square, 1 dof); off if unset"
+    sigma_velocity_mps: float = _brain_key("models.own.sigma_v_mps", gt=0, le=5)
+    sigma_yaw_rad: float = _brain_key("models.own.sigma_psi_rad", gt=0, le=math.pi)
+    sigma_height_m: float = _brain_key("models.own.sigma_z_m", gt=0, le=10)
+    q_position: float = _brain_key(
+        "models.process.sigma_qp", gt=0, le=10, description="sigma_Qp of eq. 7"
     )
-    hypotheses: int = Field(
-        1,
-        ge=1,
-        le=16,
+    q_velocity: float = _brain_key("models.process.sigma_qv", gt=0, le=10)
+    q_yaw: float = _brain_key("models.process.sigma_qpsi", gt=0, le=10)
+    q_height: float = _brain_key("models.process.sigma_qz", gt=0, le=10)
+    neighbour_timeout_s: float = _brain_key(
+        "silence_timeout_s", gt=0, le=60, description="a neighbour silent this long is forgotten"
+    )
+    max_neighbours: int = _brain_key("n_slots", ge=1, le=256, description="filter slots")
+    init_guess: Literal["flight_direction", "one_metre"] = _brain_key(
+        "init_guess", description="where a new neighbour's filter starts"
+    )
+    init_distance_m: float | None = _brain_key(
+        "init_distance_m", gt=0, le=1000,
+        description="fixed first range guess (default: the measured one)",
+    )  # fmt: skip
+    init_position_sd_m: float = _brain_key("init_position_sd_m", gt=0, le=1000)
+    gate_chi2: float | None = _brain_key(
+        "gate_chi2", gt=0, le=1000,
+        description="range innovation gate (chi-square, 1 dof); off if unset",
+    )  # fmt: skip
+    hypotheses: int = _brain_key(
+        "hypotheses", ge=1, le=16,
         description="EKFs per neighbour, started around the first guess; the best-fitting one is "
         "the estimate (default: from the method; 1 = the paper's single filter)",
-    )
-    hypothesis_memory_s: float = Field(
-        5.0, gt=0, le=600, description="how long a hypothesis' range fit counts (fading)"
-    )
-    yaw_rate_model: bool = Field(
-        False,
+    )  # fmt: skip
+    hypothesis_memory_s: float = _brain_key(
+        "hypothesis_memory_s", gt=0, le=600,
+        description="how long a hypothesis' range fit counts (fading; default: from the method)",
+    )  # fmt: skip
+    yaw_rate_model: bool = _brain_key(
+        "yaw_rate_model",
         description="predict with the autopilot's yaw rate (the own body frame turns) instead "
         "of the paper's constant headings (default: from the method; false = the paper)",
     )
@@ -306,20 +337,25 @@ class EkfConfig(_Section):
 class ConesConfig(_Section):
     """Collision cones and the escape search (paper sec. 4, eq. 8-14)."""
 
-    drone_radius_m: float = Field(0.1, ge=0, le=5, description="r of eq. 12")
-    kappa_alpha: float = Field(1.0, gt=0, le=10)
-    alpha_eq_rad: float = Field(1.7, gt=0, lt=math.pi, description="expansion at rho_eq")
-    rho_eq_m: float | None = Field(
-        None, gt=0, le=1000, description="distance of alpha_eq (default: half the arena side)"
+    drone_radius_m: float = _brain_key("cones.radius_m", ge=0, le=5, description="r of eq. 12")
+    kappa_alpha: float = _brain_key("cones.kappa_alpha", gt=0, le=10)
+    alpha_eq_rad: float = _brain_key(
+        "cones.alpha_eq_rad", gt=0, lt=math.pi, description="expansion at rho_eq"
     )
-    epsilon_alpha_m: float | None = Field(
-        None, ge=-10, le=100, description="explicit eq. 12 margin; overrides rho_eq/alpha_eq"
-    )
-    search_step_deg: float = Field(15.0, gt=0, le=180)
-    escape_speeds_mps: tuple[float, ...] = Field(
-        (1.0, 1.5, 2.0), min_length=1, max_length=8, description="higher speeds tried in order"
-    )
-    max_escape_speed_mps: float = Field(2.0, gt=0, le=15)
+    rho_eq_m: float | None = _brain_key(
+        "cones.rho_eq_m", gt=0, le=1000,
+        description="distance of alpha_eq (default: half the arena side)",
+    )  # fmt: skip
+    epsilon_alpha_m: float | None = _brain_key(
+        "cones.epsilon_alpha_m", ge=-10, le=100,
+        description="explicit eq. 12 margin; overrides rho_eq/alpha_eq",
+    )  # fmt: skip
+    search_step_deg: float = _brain_key("cones.step_deg", gt=0, le=180)
+    escape_speeds_mps: tuple[float, ...] = _brain_key(
+        "cones.escape_speeds_mps", min_length=1, max_length=8,
+        description="higher speeds tried in order",
+    )  # fmt: skip
+    max_escape_speed_mps: float = _brain_key("cones.max_escape_speed_mps", gt=0, le=15)
 
     @model_validator(mode="after")
     def _asymptote(self) -> ConesConfig:
@@ -342,19 +378,25 @@ class TaskConfig(_Section):
         description="the named avoidance method (companion.core.methods) whose settings the "
         'Brain keys left unset take: "swarmlink" (default) or "paper" (the paper\'s exactly)',
     )
-    nominal_speed_mps: float = Field(0.5, gt=0, le=10)
-    safe_distance_m: float = Field(0.25, ge=0, le=100, description="d_safe of rule M1")
-    policy: Literal["paper", "combined", "orca"] = Field(
-        "paper", description='decision rule (default: from the method; "paper" = sec. 5.1)'
+    nominal_speed_mps: float = _brain_key("task.v_nominal_mps", gt=0, le=10)
+    safe_distance_m: float = _brain_key(
+        "task.d_safe_m", ge=0, le=100, description="d_safe of rule M1"
     )
-    avoidance: bool = Field(
-        True, description="false: estimate neighbours but never steer away (a baseline)"
+    policy: Literal["paper", "combined", "orca"] = _brain_key(
+        "task.policy", description='decision rule (default: from the method; "paper" = sec. 5.1)'
+    )
+    avoidance: bool = _brain_key(
+        "task.avoidance", description="false: estimate neighbours but never steer away (a baseline)"
     )
 
     @field_validator("method")
     @classmethod
     def _known_method(cls, value: str) -> str:
         return _accepted(value, method_overrides, ValueError)
+
+
+#: the arena's corners lie within this of the origin (as `sanity.max_abs_position_m` at most)
+_ARENA_LIMIT_M = 10_000_000.0
 
 
 class ArenaConfig(_Section):
@@ -364,17 +406,20 @@ class ArenaConfig(_Section):
     frame, so a drone can take off anywhere in the arena.
     """
 
-    north_min_m: float = 0.0
-    north_max_m: float = 4.0
-    east_min_m: float = 0.0
-    east_max_m: float = 4.0
-    origin_north_m: float = 0.0
-    origin_east_m: float = 0.0
+    north_min_m: float = Field(0.0, ge=-_ARENA_LIMIT_M, le=_ARENA_LIMIT_M)
+    north_max_m: float = Field(4.0, ge=-_ARENA_LIMIT_M, le=_ARENA_LIMIT_M)
+    east_min_m: float = Field(0.0, ge=-_ARENA_LIMIT_M, le=_ARENA_LIMIT_M)
+    east_max_m: float = Field(4.0, ge=-_ARENA_LIMIT_M, le=_ARENA_LIMIT_M)
+    origin_north_m: float = Field(0.0, ge=-_ARENA_LIMIT_M, le=_ARENA_LIMIT_M)
+    origin_east_m: float = Field(0.0, ge=-_ARENA_LIMIT_M, le=_ARENA_LIMIT_M)
 
     @model_validator(mode="after")
     def _ordered(self) -> ArenaConfig:
         if not (self.north_max_m > self.north_min_m and self.east_max_m > self.east_min_m):
             raise ValueError("arena needs north_max_m > north_min_m and east_max_m > east_min_m")
+        from companion.core.task import Arena
+
+        _accepted(self.vertices_ne_m, Arena, ValueError)  # the core's own checks (area, ...)
         return self
 
     @property
@@ -465,39 +510,58 @@ class CompanionConfig(_Section):
         return self
 
     def in_force(self, section: str, key: str) -> Any:
-        """The value the daemon uses for `section.key`: the field's when the config set it or
-        no method sets that key, else `task.method`'s (what a ground station must be shown)."""
-        value = getattr(getattr(self, section), key)
-        path = BRAIN_FIELDS.get((section, key))
-        if path is None or key in getattr(self, section).model_fields_set:
-            return value
-        node: Any = method_overrides(self.task.method)
-        for name in path.split("."):
-            if not isinstance(node, Mapping) or name not in node:
-                return value
-            node = node[name]
-        return node
+        """The value the daemon uses for `section.key` (what a ground station must be shown)."""
+        return self.setting(section, key).value
+
+    def setting(self, section: str, key: str) -> Setting:
+        """`section.key`'s value in force and where it came from: the file (or the caller's
+        overrides) when it set the key; else `task.method` where the method sets its Brain
+        field; else the default (BrainParams's for a Brain key). The one rule for all keys."""
+        table = getattr(self, section)
+        name = f"{section}.{key}"
+        if key in table.model_fields_set:
+            return Setting(name, getattr(table, key), "file")
+        path = brain_paths().get((section, key))
+        if path is not None:
+            found, value = _method_value(self.task.method, path)
+            if found:
+                return Setting(name, value, "method")
+        return Setting(name, getattr(table, key), "default")
+
+    def settings(self) -> list[Setting]:
+        """Every key of the configuration with its value in force and where it came from."""
+        out = [
+            Setting(k, getattr(self, k), "file" if k in self.model_fields_set else "default")
+            for k, info in type(self).model_fields.items()
+            if not _is_section(info.annotation)
+        ]
+        for section, info in type(self).model_fields.items():
+            if _is_section(info.annotation):
+                out += [self.setting(section, key) for key in info.annotation.model_fields]
+        return out
 
     @property
     def radio_spec(self) -> str:
         """The radio spec with {swarm} and {node} filled in."""
         return self.radio.spec.replace("{swarm}", self.swarm).replace("{node}", str(self.node_id))
 
-    def brain_params(self) -> Any:
-        """The `companion.core.brain.BrainParams` these settings describe (imports the core).
-
-        `task.method`'s overrides apply to the paper's values of the fields left unset; every
-        field set explicitly (pydantic's `model_fields_set`) wins over the method.
-        """
-        from companion.core.brain import BrainParams
+    def brain_params(self) -> BrainParams:
+        """The `companion.core.brain.BrainParams` these settings describe: `task.method` on the
+        paper's parameters (with this arena), the keys it does not decide as `setting` says."""
         from companion.core.methods import override, with_method
         from companion.core.task import Arena
 
-        everything = _brain_values(self, explicit_only=False)
-        explicit = _brain_values(self, explicit_only=True)
-        arena = {"task": {"arena": Arena(self.arena.vertices_ne_m)}}
-        base = override(override(BrainParams(), everything), arena)
-        return with_method(base, self.task.method, explicit)
+        values: dict[str, Any] = {}
+        for (section, key), path in brain_paths().items():
+            s = self.setting(section, key)
+            if s.source != "method":
+                *parents, leaf = path.split(".")
+                node = values
+                for name in parents:
+                    node = node.setdefault(name, {})
+                node[leaf] = tuple(s.value) if isinstance(s.value, list | tuple) else s.value
+        base = override(_PAPER, {"task": {"arena": Arena(self.arena.vertices_ne_m)}})
+        return with_method(base, self.task.method, values)
 
     def log_path(self, utc_stamp: str) -> Path:
         """The flight-log path for a run started at `utc_stamp` (YYYYmmddTHHMMSSZ)."""
@@ -507,75 +571,42 @@ class CompanionConfig(_Section):
         return Path(text.replace("{utc}", utc_stamp))
 
 
-#: (section, key) of the config -> the BrainParams field it sets (dotted path)
-BRAIN_FIELDS: dict[tuple[str, str], str] = {
-    ("ekf", "rssi_at_1m_dbm"): "models.rssi.pn_dbm",
-    ("ekf", "path_loss_exponent"): "models.rssi.gamma",
-    ("ekf", "sigma_rssi_db"): "models.rssi.sigma_dbm",
-    ("ekf", "sigma_range_m"): "models.uwb.sigma_m",
-    ("ekf", "sigma_velocity_mps"): "models.own.sigma_v_mps",
-    ("ekf", "sigma_yaw_rad"): "models.own.sigma_psi_rad",
-    ("ekf", "sigma_height_m"): "models.own.sigma_z_m",
-    ("ekf", "q_position"): "models.process.sigma_qp",
-    ("ekf", "q_velocity"): "models.process.sigma_qv",
-    ("ekf", "q_yaw"): "models.process.sigma_qpsi",
-    ("ekf", "q_height"): "models.process.sigma_qz",
-    ("ekf", "neighbour_timeout_s"): "silence_timeout_s",
-    ("ekf", "max_neighbours"): "n_slots",
-    ("ekf", "init_guess"): "init_guess",
-    ("ekf", "init_distance_m"): "init_distance_m",
-    ("ekf", "init_position_sd_m"): "init_position_sd_m",
-    ("ekf", "gate_chi2"): "gate_chi2",
-    ("ekf", "hypotheses"): "hypotheses",
-    ("ekf", "hypothesis_memory_s"): "hypothesis_memory_s",
-    ("ekf", "yaw_rate_model"): "yaw_rate_model",
-    ("cones", "drone_radius_m"): "cones.radius_m",
-    ("cones", "kappa_alpha"): "cones.kappa_alpha",
-    ("cones", "alpha_eq_rad"): "cones.alpha_eq_rad",
-    ("cones", "rho_eq_m"): "cones.rho_eq_m",
-    ("cones", "epsilon_alpha_m"): "cones.epsilon_alpha_m",
-    ("cones", "search_step_deg"): "cones.step_deg",
-    ("cones", "escape_speeds_mps"): "cones.escape_speeds_mps",
-    ("cones", "max_escape_speed_mps"): "cones.max_escape_speed_mps",
-    ("task", "nominal_speed_mps"): "task.v_nominal_mps",
-    ("task", "safe_distance_m"): "task.d_safe_m",
-    ("task", "policy"): "task.policy",
-    ("task", "avoidance"): "task.avoidance",
-    ("safety", "max_speed_mps"): "max_command_speed_mps",
-}
+Source = Literal["file", "method", "default"]
 
 
-def _brain_values(cfg: CompanionConfig, explicit_only: bool) -> dict[str, Any]:
-    """BrainParams overrides (nested tables) from the config's Brain keys: all of them, or only
-    those the config set explicitly."""
-    out: dict[str, Any] = {}
-    for (section, key), path in BRAIN_FIELDS.items():
-        table = getattr(cfg, section)
-        if explicit_only and key not in table.model_fields_set:
-            continue
-        *parents, leaf = path.split(".")
-        node = out
-        for name in parents:
-            node = node.setdefault(name, {})
-        value = getattr(table, key)
-        node[leaf] = tuple(value) if isinstance(value, list | tuple) else value
+class Setting(NamedTuple):
+    """One key of a configuration as the daemon uses it."""
+
+    key: str  #: dotted, e.g. "ekf.hypotheses"
+    value: Any
+    source: Source  #: "file" (or the caller's overrides), "method" (task.method's), "default"
+
+
+def _is_section(annotation: Any) -> bool:
+    return isinstance(annotation, type) and issubclass(annotation, _Section)
+
+
+@functools.cache
+def brain_paths() -> dict[tuple[str, str], str]:
+    """(section, key) of every config key that sets a BrainParams field -> its dotted path."""
+    out: dict[tuple[str, str], str] = {}
+    for section, info in CompanionConfig.model_fields.items():
+        if _is_section(info.annotation):
+            for key, field_info in info.annotation.model_fields.items():
+                extra = field_info.json_schema_extra
+                if isinstance(extra, dict) and "brain" in extra:
+                    out[(section, key)] = str(extra["brain"])
     return out
 
 
-def _method_keys() -> set[tuple[str, str]]:
-    """The config keys some named method sets (their unset-ness is part of the meaning)."""
-    paths: set[str] = set()
-
-    def walk(prefix: str, table: Mapping[str, Any]) -> None:
-        for k, v in table.items():
-            if isinstance(v, Mapping):
-                walk(f"{prefix}{k}.", v)
-            else:
-                paths.add(prefix + k)
-
-    for values in METHODS.values():
-        walk("", values)
-    return {key for key, path in BRAIN_FIELDS.items() if path in paths}
+def _method_value(method: str, path: str) -> tuple[bool, Any]:
+    """(does the method set the BrainParams field at `path`, the value it sets)."""
+    node: Any = method_overrides(method)
+    for name in path.split("."):
+        if not isinstance(node, Mapping) or name not in node:
+            return False, None
+        node = node[name]
+    return True, node
 
 
 #: where every key of a daemon configuration is documented (named in "unknown key" errors)
@@ -616,12 +647,12 @@ def to_toml(cfg: CompanionConfig) -> str:
     """The config as TOML text that `load_config` reads back to the same meaning.
 
     Paths are written absolute (relative ones taken from the current directory), so the file
-    means the same wherever it is written (`companion.configfile.dumps`). A key a named method
-    sets (e.g. `ekf.hypotheses`) is written only when it was set explicitly: left unset, it
-    reads back unset and keeps taking `task.method`'s value.
+    means the same wherever it is written (`companion.configfile.dumps`). A key that sets the
+    Brain is written only when it was set: left unset, it reads back unset and keeps taking
+    `task.method`'s value or its default.
     """
     data = cfg.model_dump(exclude_none=True)
-    for section, key in _method_keys():
+    for section, key in brain_paths():
         if key not in getattr(cfg, section).model_fields_set:
             data[section].pop(key, None)
     return configfile.dumps(data)

@@ -100,7 +100,7 @@ class BrainParams:
     cones: ConeParams = field(default_factory=ConeParams)
     task: TaskParams = field(default_factory=TaskParams)
     orca: OrcaParams = field(default_factory=OrcaParams)  #: with task.policy = "orca"
-    n_slots: int = 8
+    n_slots: int = 16
     silence_timeout_s: float = 2.0
     max_command_speed_mps: float = 2.0
     hypotheses: int = 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import os
@@ -14,6 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 
+from companion import config as config_module
 from companion import configfile
 from companion.config import (
     CompanionConfig,
@@ -415,3 +417,63 @@ def test_written_configs_keep_the_method_deciding_what_was_left_unset(tmp_path):
     assert cfg.in_force("ekf", "sigma_rssi_db") == 4.0 and cfg.in_force("task", "policy") == (
         cfg.brain_params().task.policy
     )
+
+
+def test_the_example_sets_nothing_a_method_decides():
+    """A key some method sets, written in the example, would override that method for
+    everyone who copies the file: every such key stays commented out."""
+    from companion.config import brain_paths
+    from companion.core.methods import METHODS
+
+    data = tomllib.loads(EXAMPLE.read_text())
+    decided = {
+        (section, key)
+        for (section, key), path in brain_paths().items()
+        for method in METHODS
+        if config_module._method_value(method, path)[0]
+    }
+    assert ("ekf", "hypotheses") in decided and ("ekf", "hypothesis_memory_s") in decided
+    assert sorted(k for k in decided if k[1] in data.get(k[0], {})) == []
+
+
+def test_brain_keys_default_to_the_brain_parameters():
+    """The config's defaults are BrainParams's (one place), slots included."""
+    from companion.config import brain_paths
+    from companion.core.brain import BrainParams
+
+    cfg = drone_config(1, task={"method": "paper"})
+    paper = BrainParams()
+    assert len(brain_paths()) > 30
+    for (section, key), path in brain_paths().items():
+        want = paper
+        for name in path.split("."):
+            want = getattr(want, name)
+        assert cfg.in_force(section, key) == want, f"{section}.{key}"
+    assert cfg.brain_params().n_slots == paper.n_slots == cfg.ekf.max_neighbours
+
+
+def test_check_config_prints_every_value_in_force_and_where_it_came_from(tmp_path, capsys):
+    from companion import cli
+
+    path = tmp_path / "d.toml"
+    path.write_text("node_id = 3\n[ekf]\nsigma_rssi_db = 4.0\n[rates]\ncontrol_hz = 20.0\n")
+    args = argparse.Namespace(_command="check-config", config=path)
+    assert cli.run(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith(f"{path}: OK: node 3")
+    cfg = load_config(path)
+    lines = out[1:]
+    dumped = cfg.model_dump()
+    n_keys = sum(len(v) if isinstance(v, dict) else 1 for v in dumped.values())
+    assert len(lines) == n_keys > 70  # every key, once
+    assert len({line.split(" = ")[0] for line in lines}) == n_keys
+    assert "  node_id = 3  (file)" in lines
+    assert "  ekf.sigma_rssi_db = 4.0  (file)" in lines
+    assert "  rates.control_hz = 20.0  (file)" in lines
+    assert "  rates.radio_hz = 5.0  (default)" in lines
+    method = cfg.brain_params()
+    assert f"  ekf.hypotheses = {method.hypotheses}  (method swarmlink)" in lines
+    assert f"  ekf.hypothesis_memory_s = {method.hypothesis_memory_s}  (method swarmlink)" in lines
+    assert "  task.policy = 'paper'  (default)" in lines  # the method leaves the rule alone
+    # what is printed is what flies: every Brain key as the Brain gets it
+    assert method.models.rssi.sigma_dbm == 4.0 and method.hypotheses > 1
