@@ -36,11 +36,9 @@ import logging
 import math
 import signal
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import Any, Protocol
 
 from companion import protocol
 from companion.admission import FrameAdmission
@@ -52,16 +50,26 @@ from companion.autopilot.errors import (
     LinkLostError,
 )
 from companion.config import CompanionConfig
-from companion.core.brain import BrainDiagnostics, NeighbourDiagnostics
+from companion.core.brain import BrainDiagnostics, BrainParams
 from companion.core.sanity import own_state_problem
-from companion.core.types import NeighbourMessage, Reception, VelocityCommand
+from companion.core.types import NeighbourMessage, OwnState, Reception, VelocityCommand
 from companion.errors import CompanionError, DaemonError, DaemonStartError, VehicleNotFoundError
-from companion.flightlog import FlightLog, FlightLogError, RejectRecorder
+from companion.flightlog import (
+    FlightLog,
+    FlightLogError,
+    RejectRecorder,
+    command_record,
+    estimate_record,
+    own_state_record,
+    own_state_reject_record,
+    reception_record,
+)
 from companion.ground_control import GroundControl
 from companion.keys import swarm_codec
 from companion.radio_link import RadioLink
 from companion.stats import DaemonStats
 from companion.warmup import warm_up
+from companion.watchdog import Transition, Watchdog
 from radio_drivers import open_radio
 from radio_drivers.base import RadioDriver
 from radio_drivers.errors import RadioError
@@ -73,6 +81,20 @@ EXIT_FAILED = 1
 EXIT_CANNOT_START = 3  #: `swarmlink fly` could not start (no vehicle, no radio, no log)
 
 __all__ = ["EXIT_CANNOT_START", "EXIT_FAILED", "EXIT_OK", "Daemon", "DaemonStats", "main"]
+
+
+class DroneBrain(Protocol):
+    """What the daemon needs of its Brain (`companion.core.brain.Brain`)."""
+
+    #: setting it reconfigures the Brain, in force from its next step (a new filter bank, its
+    #: neighbours re-learned, when the bank's shape changes)
+    params: BrainParams
+
+    def step(
+        self, t_s: float, own: OwnState, receptions: Sequence[Reception]
+    ) -> tuple[VelocityCommand, BrainDiagnostics]:
+        """The command to fly now, from the receptions since the last step."""
+        ...
 
 
 class Daemon:
@@ -89,7 +111,7 @@ class Daemon:
         log_path: str | None = None,
         autopilot_factory: Callable[[CompanionConfig], Autopilot] | None = None,
         radio_factory: Callable[[CompanionConfig], RadioDriver] | None = None,
-        brain_factory: Callable[[CompanionConfig], Any] | None = None,
+        brain_factory: Callable[[CompanionConfig], DroneBrain] | None = None,
         clock: Callable[[], float] = time.monotonic,
         config_path: str | Path | None = None,
         save_params: bool = False,
@@ -112,23 +134,20 @@ class Daemon:
             lambda: self._radio_factory(cfg), cfg.radio_spec, stats=self.stats, event=self._event
         )
         self.admission: FrameAdmission | None = None  #: built once the flight log is open
-        self.brain: Any = None
+        self.brain: DroneBrain | None = None
         self.codec = swarm_codec(
             cfg.key_file, node_id=cfg.node_id, allowed_senders=cfg.allowed_senders,
             max_message_age_s=cfg.max_message_age_s,
         )  # fmt: skip
         self._seq = protocol.sequence_start(time.time())
         self._state: AutopilotState | None = None
-        self._last_good_state_t_s: float | None = None
+        self.watchdog = Watchdog(cfg.safety.stale_state_s)
         self.sanity_limits = cfg.sanity.limits()  #: what own states and messages may plausibly say
         self._last_sane_own_t_s: float | None = None
         self._last_logged_own_t_s = -math.inf
-        self._withheld: str = "starting"  # why setpoints are withheld now ("" = commanding)
-        self._commanded = False  # a setpoint went out at least once
         #: the ground station's side: params, pause/resume/handback/land (`save_params`: a
         #: parameter set from the ground is written back to `config_path`)
         self.ground = self._ground_control(config_path, save_params)
-        self._held_yaw_rad: float | None = None
         self._pending: list[Reception] = []
         self._last_step_s = -math.inf
 
@@ -256,7 +275,7 @@ class Daemon:
         self._event("link_up", f"vehicle on {ap_cfg.connection}", flavour=state.flavour,
                     mode=state.mode, armed=state.armed)  # fmt: skip
         self._state = state
-        self._last_good_state_t_s = state.t_s
+        self.watchdog.state_seen(state.t_s)
         return ap
 
     async def _maybe_take_off(self) -> None:
@@ -283,7 +302,7 @@ class Daemon:
             self._event("radio_error", str(exc))
             raise DaemonStartError(f"cannot start: radio {self.cfg.radio_spec}: {exc}") from exc
 
-    def _start_brain(self) -> Any:
+    def _start_brain(self) -> DroneBrain:
         """Build (and so warm up: compiled kernels, slot arrays) the Brain, before any arming."""
         try:
             return self._brain_factory(self.cfg)
@@ -305,11 +324,8 @@ class Daemon:
         if ap is None:
             return
         state = ap.latest
-        yaw = (
-            self._held_yaw_rad
-            if self._held_yaw_rad is not None
-            else (state.own.yaw_rad if state is not None else 0.0)
-        )
+        held = self.watchdog.held_yaw_rad
+        yaw = held if held is not None else (state.own.yaw_rad if state is not None else 0.0)
         if state is None or not state.guided:  # the pilot's (or nobody's): never touched
             mode = state.mode if state is not None else ""
             self._event("shutdown_action", f"{action} skipped: the vehicle is in {mode or '?'}",
@@ -351,32 +367,26 @@ class Daemon:
         assert flog is not None
         if prev is not None and prev.link_ok and not state.link_ok:
             self.stats.links_lost += 1
-            last = self._last_good_state_t_s
+            last = self.watchdog.last_good_state_t_s
             # by the daemon's own clock: from the last state it got to the moment it knows
             delay = self.clock() - last if last is not None else math.nan
             self.stats.link_detection_delays_s.append(delay)
             self._event("link_lost", "autopilot silent: stopped commanding",
                         detection_delay_s=delay, last_state_t_s=last,
                         link_timeout_s=self.cfg.autopilot.link_timeout_s)  # fmt: skip
-            self._held_yaw_rad = None
+            self.watchdog.link_lost()
             return
         if not state.link_ok:
             return
         if prev is not None and not prev.link_ok:
             self._event("link_restored", "autopilot back", flavour=state.flavour,
                         state_t_s=state.own.t_s, mode=state.mode, armed=state.armed)  # fmt: skip
-        self._last_good_state_t_s = state.t_s
+        self.watchdog.state_seen(state.t_s)
         if state.own.t_s <= self._last_logged_own_t_s:
             return  # a link-status sample repeating an old state: nothing new to log
         self._last_logged_own_t_s = state.own.t_s
         self.stats.states += 1
-        own = state.own
-        flog.write("/own_state", state.t_s, {
-            "vx_body_mps": own.vx_body_mps, "vy_body_mps": own.vy_body_mps,
-            "yaw_rad": own.yaw_rad, "height_m": own.height_m, "north_m": own.north_m,
-            "east_m": own.east_m, "state_t_s": own.t_s, "armed": state.armed,
-            "mode": state.mode,
-        })  # fmt: skip
+        flog.write("/own_state", state.t_s, own_state_record(state.own, state.armed, state.mode))
 
     def _own_state_sane(self, state: AutopilotState) -> bool:
         """Refuse (count, log) an own state that is not finite, absurd or older than the last."""
@@ -391,22 +401,13 @@ class Daemon:
         assert self.rejects is not None
         if not self.rejects.admit(state.t_s, "own_state", problem, counts[problem]):
             return False  # a flood: counted in the next summary record
-        own = state.own
-        self.flightlog.write("/reject", state.t_s, {  # type: ignore[union-attr]
-            "reason": "own_state", "why": problem, "count": counts[problem],
-            "message": f"own state t={own.t_s} v=({own.vx_body_mps}, {own.vy_body_mps}) "
-            f"yaw={own.yaw_rad} h={own.height_m} ne=({own.north_m}, {own.east_m})",
-        })  # fmt: skip
+        record = own_state_reject_record(state.own, problem, counts[problem])
+        self.flightlog.write("/reject", state.t_s, record)  # type: ignore[union-attr]
         return False
 
     def _fresh_state(self, now_s: float) -> AutopilotState | None:
         """The latest state if the link is up and it is younger than safety.stale_state_s."""
-        state = self._state
-        if state is None or not state.link_ok:
-            return None
-        if now_s - state.own.t_s > self.cfg.safety.stale_state_s:
-            return None
-        return state
+        return self.watchdog.fresh(self._state, now_s)
 
     async def _ticks(self, period_s: float) -> AsyncIterator[float]:
         """The daemon's clock every `period_s`, on a fixed schedule (no drift from the work
@@ -469,13 +470,7 @@ class Daemon:
                 self._keep_pending(self.clock(), receptions)  # fused at the next control tick
         finally:  # logged after the setpoint went out: the log is not in the latency
             for r in receptions:
-                m = r.message
-                flog.write("/reception", r.rx_time_s, {
-                    "sender_id": m.sender_id, "seq": m.seq, "rx_time_s": r.rx_time_s,
-                    "rssi_dbm": r.rssi_dbm, "range_m": r.range_m,
-                    "vx_body_mps": m.vx_body_mps, "vy_body_mps": m.vy_body_mps,
-                    "yaw_rad": m.yaw_rad, "height_m": m.height_m, "flags": m.flags,
-                })  # fmt: skip
+                flog.write("/reception", r.rx_time_s, reception_record(r))
 
     async def _control_loop(self) -> None:
         period = 1.0 / self.cfg.rates.control_hz
@@ -502,11 +497,11 @@ class Daemon:
 
     def _withhold(self, now_s: float, reason: str) -> None:
         self.stats.setpoints_withheld[reason] += 1
-        self._held_yaw_rad = None  # when commanding resumes, hold the heading of that moment
-        if self._withheld != reason:
-            self._withheld = reason
-            # before the first command there is nothing to stop: the daemon is waiting
-            self._event("commanding_stopped" if self._commanded else "waiting", reason)
+        self._report(self.watchdog.withhold(reason))
+
+    def _report(self, change: Transition | None) -> None:
+        if change is not None:
+            self._event(change.kind, change.message)
 
     def _keep_pending(self, now_s: float, receptions: list[Reception]) -> None:
         """Hold receptions for the next Brain step; during an outage only the recent ones."""
@@ -523,37 +518,23 @@ class Daemon:
         if state is None:
             # No own state to fuse them with: keep them (bounded) for when the state is back.
             self._keep_pending(now_s, receptions)
-            why = "link_down" if self._state is None or not self._state.link_ok else "state_stale"
-            self._withhold(now_s, why)
+            self._withhold(now_s, self.watchdog.blind_reason(self._state))
             return
         receptions = self._pending + receptions if self._pending else receptions
         self._pending = []
         self._last_step_s = now_s
+        assert self.brain is not None
         command, diag = self.brain.step(now_s, state.own, receptions)
         self.stats.brain_steps += 1
         try:
-            why = self._not_commanding(state)
+            live = self.autopilot.latest if self.autopilot is not None else None
+            why = self.watchdog.refusal(state, live, self.ground.paused)
             if why:
                 self._withhold(now_s, why)
             else:
                 await self._send_command(now_s, state, command, receptions, trigger)
         finally:  # the setpoint first, the log after
             self._log_estimates(now_s, diag, {r.message.sender_id for r in receptions})
-
-    def _not_commanding(self, state: AutopilotState) -> str:
-        """Why no setpoint may go out now ("" = it may): paused by the ground station, not
-        guided (the pilot's mode always wins: the link's latest heartbeat counts, not only the
-        state sample), disarmed, or not airborne yet (a pilot's take-off must finish first)."""
-        live = self.autopilot.latest if self.autopilot is not None else None
-        if self.ground.paused:
-            return "paused"
-        if not state.armed:
-            return "disarmed"
-        if not state.guided or (live is not None and not live.guided):
-            return "not_guided"
-        if not state.airborne:
-            return "not_airborne"
-        return ""
 
     async def _send_command(
         self,
@@ -566,35 +547,25 @@ class Daemon:
         """Clamp, turn to the local frame, send; then log the /command record."""
         ap = self.autopilot
         assert ap is not None
-        if self._withheld:
-            if self._commanded:
-                self._event("commanding_resumed", f"after {self._withheld}")
-            else:
-                self._event("commanding_started", f"after {self._withheld}")
-            self._withheld = ""
-            self._commanded = True
-        if self._held_yaw_rad is None:
-            self._held_yaw_rad = state.own.yaw_rad
+        self._report(self.watchdog.release(state.own.yaw_rad))
+        held_yaw = self.watchdog.held_yaw_rad
+        assert held_yaw is not None
         vx, vy, clamped = _clamp(command, self.cfg.safety.max_speed_mps)
         # `frames.body_to_ne` of one vector, in floats (numpy's per-call cost would dominate)
         c, s = math.cos(state.own.yaw_rad), math.sin(state.own.yaw_rad)
         vn, ve = c * vx - s * vy, s * vx + c * vy
         try:
-            await ap.send_velocity_ne(vn, ve, self._held_yaw_rad)
+            await ap.send_velocity_ne(vn, ve, held_yaw)
         except LinkLostError:
             self._withhold(now_s, "link_down")
             return
         sent_s = self.clock()
         self.stats.setpoints += 1
-        record = {
-            "vx_body_mps": vx, "vy_body_mps": vy, "vn_mps": vn, "ve_mps": ve,
-            "yaw_rad": self._held_yaw_rad, "rule": _rule_name(command.rule),
-            "state_age_s": now_s - state.own.t_s, "clamped": clamped, "trigger": trigger,
-        }  # fmt: skip
-        record["step_s"] = sent_s - now_s
-        if receptions:
-            record["latency_s"] = sent_s - min(r.rx_time_s for r in receptions)
-            record["n_receptions"] = len(receptions)
+        latency = sent_s - min(r.rx_time_s for r in receptions) if receptions else None
+        record = command_record(
+            (vx, vy), (vn, ve), held_yaw, _rule_name(command.rule), now_s - state.own.t_s,
+            clamped, trigger, sent_s - now_s, latency, len(receptions),
+        )  # fmt: skip
         self.flightlog.write("/command", sent_s, record)  # type: ignore[union-attr]
 
     def _log_estimates(self, t_s: float, diag: BrainDiagnostics, heard: set[int]) -> None:
@@ -619,7 +590,7 @@ class Daemon:
         assert flog is not None
         for n in diag.neighbours:
             if n.sender_id in heard:
-                flog.write("/estimate", t_s, _estimate_record(n))
+                flog.write("/estimate", t_s, estimate_record(n))
 
     # -- the ground station (companion.ground_control) -------------------------------------
 
@@ -631,7 +602,7 @@ class Daemon:
             # blind (no fresh own state) or deaf (radio down): the heartbeat says CRITICAL
             healthy=lambda: (self._fresh_state(self.clock()) is not None
                              and self.radio_link.ok.is_set()),
-            commanding=lambda: self._commanded and not self._withheld,
+            commanding=lambda: self.watchdog.commanding,
             rejected=lambda: sum(self.stats.rejected.values()),
             event=self._event, clock=self.clock, config_path=config_path, save_params=save,
         )  # fmt: skip
@@ -640,9 +611,8 @@ class Daemon:
         """A validated configuration from the ground (`field` changed): in force from the next
         step; a new filter bank when its shape changes (neighbours are then re-learned)."""
         self.cfg = new_cfg
-        if field == "hypotheses":
-            self.brain = self._brain_factory(new_cfg)
-        elif hasattr(self.brain, "params"):
+        self.watchdog.stale_state_s = new_cfg.safety.stale_state_s
+        if self.brain is not None:
             self.brain.params = new_cfg.brain_params()
         if field == "max_speed_mps" and self.autopilot is not None:
             self.autopilot.max_speed_mps = new_cfg.safety.max_speed_mps + 1e-6
@@ -688,34 +658,6 @@ def _rule_name(rule: Any) -> str:
     return getattr(rule, "name", str(rule))
 
 
-def _estimate_record(n: NeighbourDiagnostics) -> dict[str, Any]:
-    """One neighbour's estimate as a /estimate record (own body frame, at the step time)."""
-    return {
-        "sender_id": n.sender_id,
-        "x_m": n.rel_pos_body_m[0],
-        "y_m": n.rel_pos_body_m[1],
-        "range_m": n.range_m,
-        "bearing_rad": n.bearing_rad,
-        "cone_alpha_rad": n.cone_alpha_rad,
-        "vx_rel_mps": n.rel_vel_body_mps[0],
-        "vy_rel_mps": n.rel_vel_body_mps[1],
-        "last_rx_s": n.last_rx_s,
-        **_filter_fields(n.x, n.P),
-    }
-
-
-def _filter_fields(x: np.ndarray, P: np.ndarray) -> dict[str, Any]:
-    """The filter's state, its variances and the position block's covariance, in micro-units.
-
-    Not the whole 10 x 10 covariance: 21 numbers instead of 110 make the record five times
-    cheaper to encode (float to JSON text is most of a record's cost), and the diagonal plus
-    `cov_xy` is what an evaluation reads (each state's 1-sigma, the position error ellipse).
-    Rounded to 1e-6: plenty for a log, and shorter text.
-    """
-    v = np.round(np.concatenate((x, P.diagonal(), P[0, 1:2])), 6).tolist()
-    return {"state": v[:10], "variance": v[10:20], "cov_xy": v[20]}
-
-
 def _default_autopilot(cfg: CompanionConfig) -> Autopilot:
     return open_autopilot(
         cfg.autopilot.connection,
@@ -730,7 +672,7 @@ def _default_autopilot(cfg: CompanionConfig) -> Autopilot:
     )
 
 
-def _default_brain(cfg: CompanionConfig) -> Any:
+def _default_brain(cfg: CompanionConfig) -> DroneBrain:
     from companion.core.brain import Brain
 
     return Brain(cfg.brain_params(), cfg.node_id)

@@ -27,12 +27,16 @@ from collections import Counter
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+
+if TYPE_CHECKING:
+    from companion.core.brain import NeighbourDiagnostics
+    from companion.core.types import OwnState, Reception
 
 __all__ = [
     "TOPICS",
@@ -40,7 +44,12 @@ __all__ = [
     "FlightLogError",
     "LogRecord",
     "RejectRecorder",
+    "command_record",
+    "estimate_record",
+    "own_state_record",
+    "own_state_reject_record",
     "read_flightlog",
+    "reception_record",
     "reject_counts",
 ]
 
@@ -152,6 +161,93 @@ TOPICS: dict[str, dict] = {
         ["t_s", "kind"],
     ),
 }
+
+
+# -- the records of each topic, built here beside their schemas --------------------------------
+
+
+def own_state_record(own: OwnState, armed: bool, mode: str) -> dict[str, Any]:
+    """A /own_state record: the autopilot's state as the Brain gets it."""
+    return {
+        "vx_body_mps": own.vx_body_mps, "vy_body_mps": own.vy_body_mps, "yaw_rad": own.yaw_rad,
+        "height_m": own.height_m, "north_m": own.north_m, "east_m": own.east_m,
+        "state_t_s": own.t_s, "armed": armed, "mode": mode,
+    }  # fmt: skip
+
+
+def own_state_reject_record(own: OwnState, why: str, count: int) -> dict[str, Any]:
+    """A /reject record of an own state refused as implausible (`why`, the `count`-th)."""
+    return {
+        "reason": "own_state", "why": why, "count": count,
+        "message": f"own state t={own.t_s} v=({own.vx_body_mps}, {own.vy_body_mps}) "
+        f"yaw={own.yaw_rad} h={own.height_m} ne=({own.north_m}, {own.east_m})",
+    }  # fmt: skip
+
+
+def reception_record(r: Reception) -> dict[str, Any]:
+    """A /reception record: one admitted neighbour message and what the radio measured."""
+    m = r.message
+    return {
+        "sender_id": m.sender_id, "seq": m.seq, "rx_time_s": r.rx_time_s,
+        "rssi_dbm": r.rssi_dbm, "range_m": r.range_m,
+        "vx_body_mps": m.vx_body_mps, "vy_body_mps": m.vy_body_mps,
+        "yaw_rad": m.yaw_rad, "height_m": m.height_m, "flags": m.flags,
+    }  # fmt: skip
+
+
+def command_record(
+    body_mps: tuple[float, float],
+    ne_mps: tuple[float, float],
+    yaw_rad: float,
+    rule: str,
+    state_age_s: float,
+    clamped: bool,
+    trigger: str,
+    step_s: float,
+    latency_s: float | None = None,
+    n_receptions: int = 0,
+) -> dict[str, Any]:
+    """A /command record: the setpoint sent (body and north-east), the rule that chose it,
+    what triggered the step and how long it took (`latency_s` from the oldest reception)."""
+    record = {
+        "vx_body_mps": body_mps[0], "vy_body_mps": body_mps[1], "vn_mps": ne_mps[0],
+        "ve_mps": ne_mps[1], "yaw_rad": yaw_rad, "rule": rule, "state_age_s": state_age_s,
+        "clamped": clamped, "trigger": trigger, "step_s": step_s,
+    }  # fmt: skip
+    if n_receptions:
+        record["latency_s"] = latency_s
+        record["n_receptions"] = n_receptions
+    return record
+
+
+def estimate_record(n: NeighbourDiagnostics) -> dict[str, Any]:
+    """One neighbour's estimate as a /estimate record (own body frame, at the step time)."""
+    return {
+        "sender_id": n.sender_id,
+        "x_m": n.rel_pos_body_m[0],
+        "y_m": n.rel_pos_body_m[1],
+        "range_m": n.range_m,
+        "bearing_rad": n.bearing_rad,
+        "cone_alpha_rad": n.cone_alpha_rad,
+        "vx_rel_mps": n.rel_vel_body_mps[0],
+        "vy_rel_mps": n.rel_vel_body_mps[1],
+        "last_rx_s": n.last_rx_s,
+        **_filter_fields(n.x, n.P),
+    }
+
+
+def _filter_fields(x: Any, P: Any) -> dict[str, Any]:
+    """The filter's state, its variances and the position block's covariance, in micro-units.
+
+    Not the whole 10 x 10 covariance: 21 numbers instead of 110 make the record much cheaper
+    to encode (float to JSON text is most of a record's cost), and the diagonal plus
+    `cov_xy` is what an evaluation reads (each state's 1-sigma, the position error ellipse).
+    Rounded to 1e-6: plenty for a log, and shorter text.
+    """
+    import numpy as np  # the daemon has it loaded; readers of a log need it not
+
+    v = np.round(np.concatenate((x, P.diagonal(), P[0, 1:2])), 6).tolist()
+    return {"state": v[:10], "variance": v[10:20], "cov_xy": v[20]}
 
 
 class FlightLogError(RuntimeError):

@@ -279,7 +279,7 @@ class Brain:
     The Brain owns the arrays of `state`: on the compiled path a step updates them in place
     (no per-step copy of every filter). To start another Brain from this one's state, give it
     a copy (`BrainState(*(None if a is None else a.copy() for a in brain.state))`). Setting
-    `params` (a reconfiguration) chooses the backend again.
+    `params` (a reconfiguration) chooses the backend again (see the setter).
     """
 
     def __init__(self, params: BrainParams, own_id: int, backend: Backend | None = None) -> None:
@@ -295,8 +295,14 @@ class Brain:
 
     @params.setter
     def params(self, params: BrainParams) -> None:
+        """A reconfiguration, in force from the next step; when the filter bank's shape changes
+        (slots, hypotheses) a new empty one replaces it and the neighbours are re-learned."""
+        old = self._params
         self._params = params
         self.backend = select_backend(params)
+        if (params.n_slots, params.hypotheses) != (old.n_slots, old.hypotheses):
+            self.state = initial_state((), params.n_slots, params.hypotheses)
+            self._slot_of = {}
 
     @property
     def neighbour_ids(self) -> tuple[int, ...]:

@@ -15,8 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from companion.core.brain import NeighbourDiagnostics
-from companion.daemon import _estimate_record
-from companion.flightlog import TOPICS, FlightLog, FlightLogError, read_flightlog
+from companion.flightlog import TOPICS, FlightLog, FlightLogError, estimate_record, read_flightlog
 from sitl_harness.fullstack.processes import supervised_popen
 
 REPO = Path(__file__).resolve().parents[2]
@@ -157,7 +156,7 @@ def test_the_daemons_estimate_record_keeps_the_variances_and_the_position_block(
     n = NeighbourDiagnostics(4, 0, x, P, (1.0, 2.0), (0.1, 0.0), 2.24, 1.1, 0.3, 9.5)
     path = tmp_path / "e.mcap"
     with FlightLog(path, clock_t_s=0.0) as log:
-        log.write("/estimate", 1.0, _estimate_record(n))
+        log.write("/estimate", 1.0, estimate_record(n))
     (rec,) = list(read_flightlog(path))
     assert _conforms(rec.data, TOPICS["/estimate"])
     assert rec.data["sender_id"] == 4 and rec.data["x_m"] == 1.0 and rec.data["range_m"] == 2.24

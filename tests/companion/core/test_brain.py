@@ -242,3 +242,19 @@ def test_three_drones_with_uwb_estimates_do_not_collide(seed):
     min_dist, counts, _, _ = fly_swarm(params, 3, 45.0, seed=seed, measure="uwb", yaw_rate=0.05)
     assert min_dist > 0.2
     assert counts[Rule.M2] > 20 and counts[Rule.M1] > 20
+
+
+def test_a_reconfiguration_that_reshapes_the_filters_starts_an_empty_bank():
+    """More hypotheses or slots: a new bank (neighbours re-learned); other changes keep it."""
+    import dataclasses
+
+    params = BrainParams(task=TaskParams(arena=ARENA))
+    brain = Brain(params, own_id=1)
+    brain.step(0.1, own_at(0.1), [rx(3, 1, 0.05)])
+    assert brain.neighbour_ids == (3,)
+    brain.params = dataclasses.replace(params, gate_chi2=6.6)  # same shape: the bank stays
+    assert brain.neighbour_ids == (3,) and brain.backend.name in ("numpy", "numba")
+    brain.params = dataclasses.replace(params, hypotheses=4)
+    assert brain.neighbour_ids == () and brain.state.hx.shape == (params.n_slots, 4, 10)
+    _, d = brain.step(0.2, own_at(0.2), [rx(3, 2, 0.15)])
+    assert d.created == (3,)
