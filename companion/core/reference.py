@@ -131,7 +131,6 @@ def ingest(
     the health check resets it). `inplace` is the backends' common signature: numpy always
     returns new arrays.
     """
-    models = params.models
     shape = state.active.shape
     received = np.broadcast_to(np.asarray(rx.received, dtype=bool), shape)
     seq = np.asarray(rx.seq, dtype=np.int64)
@@ -153,33 +152,9 @@ def ingest(
     if rows.size == 0:
         return state, info
 
-    # the accepted rows, flat: own state per drone, reception per slot
-    batch_shape, n_slots = shape[:-1], shape[-1]
-    drone = rows // n_slots
-    vx, vy, yaw, height, north, east = (_flat(a, batch_shape) for a in own[:6])
-    rate = None
-    if params.yaw_rate_model and own.yaw_rate_radps is not None:
-        rate = _flat(own.yaw_rate_radps, batch_shape)[drone]
+    rows_in = _gather(params, state, own, rx, rows)
     seq_k = _flat(seq, shape, np.int64)[rows]
     rx_t_k = _flat(rx_t, shape)[rows]
-    rssi = _flat(rx.rssi_dbm, shape)[rows]
-    rng = _flat(rx.range_m, shape)[rows]
-    z_own = models.own.measure(
-        np.stack([vx[drone], vy[drone]], axis=-1),
-        np.stack([_flat(rx.vx_body_mps, shape)[rows], _flat(rx.vy_body_mps, shape)[rows]], -1),
-        _flat(rx.yaw_rad, shape)[rows],
-        yaw[drone],
-        _flat(rx.height_m, shape)[rows],
-        height[drone],
-    )
-    pos_ne = None
-    if params.init_guess != "one_metre":
-        pos_ne = np.stack([north, east], axis=-1)
-
-    last_rx = state.last_rx_s.reshape(-1)[rows]
-    was_active = state.active.reshape(-1)[rows]
-    dt = np.clip(np.where(was_active, rx_t_k - last_rx, 0.0), 0.0, params.silence_timeout_s)
-    rows_in = _RowsIn(z_own, rssi, rng, drone, yaw, pos_ne, ~was_active, dt, rate)
     x = state.x.copy()
     P = state.P.copy()
     K = params.hypotheses
@@ -215,6 +190,38 @@ class _RowsIn(NamedTuple):
     new: NDArray[np.bool_]  #: the slot is new: start its filter before the update
     dt: NDArray[np.float64]
     yaw_rate: NDArray[np.float64] | None = None  #: own yaw rate per row (yaw_rate_model)
+
+
+def _gather(
+    params: BrainParams, state: BrainState, own: OwnArrays, rx: ReceptionArrays, rows: NDArray
+) -> _RowsIn:
+    """The accepted flat `rows`' inputs to the filters: own state per drone, reception per
+    slot, the own-state measurement rows, and each filter's dt since its last message."""
+    shape = state.active.shape
+    batch_shape, n_slots = shape[:-1], shape[-1]
+    drone = rows // n_slots
+    vx, vy, yaw, height, north, east = (_flat(a, batch_shape) for a in own[:6])
+    rate = None
+    if params.yaw_rate_model and own.yaw_rate_radps is not None:
+        rate = _flat(own.yaw_rate_radps, batch_shape)[drone]
+    rx_t_k = _flat(np.asarray(rx.rx_time_s, dtype=float), shape)[rows]
+    rssi = _flat(rx.rssi_dbm, shape)[rows]
+    rng = _flat(rx.range_m, shape)[rows]
+    z_own = params.models.own.measure(
+        np.stack([vx[drone], vy[drone]], axis=-1),
+        np.stack([_flat(rx.vx_body_mps, shape)[rows], _flat(rx.vy_body_mps, shape)[rows]], -1),
+        _flat(rx.yaw_rad, shape)[rows],
+        yaw[drone],
+        _flat(rx.height_m, shape)[rows],
+        height[drone],
+    )
+    pos_ne = None
+    if params.init_guess != "one_metre":
+        pos_ne = np.stack([north, east], axis=-1)
+    last_rx = state.last_rx_s.reshape(-1)[rows]
+    was_active = state.active.reshape(-1)[rows]
+    dt = np.clip(np.where(was_active, rx_t_k - last_rx, 0.0), 0.0, params.silence_timeout_s)
+    return _RowsIn(z_own, rssi, rng, drone, yaw, pos_ne, ~was_active, dt, rate)
 
 
 def _filter_rows(

@@ -343,60 +343,15 @@ def decide(
     cn, sn = np.cos(minus), np.sin(minus)  # north-east -> body
 
     wall = wall_state(task.arena, pos, _turn(c, s, vel_b), task.d_safe_m)
-    m1 = wall.m1
-    centre_dir = towards_centre_ne(task.arena, pos)
     in_cones = inside_union(vel_b[:, None, :], cones)[:, 0]
     prev_b = v_nom * _turn(cn, sn, prev_dir)
+    f = _Flat(pos, c, s, cn, sn, prev_dir, prev_b, towards_centre_ne(task.arena, pos), wall.m1,
+              in_cones, cones)  # fmt: skip
     cmd_b = prev_b.copy()
     rule = np.zeros(b, dtype=np.int8)  # Rule.NONE
     n_rej = np.zeros(b, dtype=np.int64)
-
-    if task.policy == "paper":
-        rows = np.flatnonzero(in_cones & ~m1)
-        if rows.size:
-            res = escape_search_rows(
-                prev_b[rows],
-                np.full(rows.size, v_nom),
-                Cones(*(a[rows] for a in cones)),
-                cone_params,
-            )
-            cmd_b[rows] = res.velocity_mps
-            rule[rows] = np.where(res.found, Rule.M2, Rule.FALLBACK)
-            n_rej[rows] = res.n_rejected
-        if m1.any():
-            cmd_b[m1] = v_nom * _turn(cn[m1], sn[m1], centre_dir[m1])
-            rule[m1] = Rule.M1
-    else:
-        cmd_in_cones = inside_union(prev_b[:, None, :], cones)[:, 0]
-        rows = np.flatnonzero(m1 | in_cones | cmd_in_cones)
-        if rows.size:
-            m1_r = m1[rows]
-            start = np.where(m1_r[:, None], centre_dir[rows], prev_dir[rows])
-            start = _turn(cn[rows], sn[rows], start)
-            speed = np.full(rows.size, v_nom)
-            cones_r = Cones(*(a[rows] for a in cones))
-            levels, valid = speed_levels(speed, cone_params)
-            m = cone_params.n_headings
-            cand = candidates(start, levels, math.radians(cone_params.step_deg), m)
-            used = np.repeat(valid, m, axis=-1)
-            walls_ok = _wall_admissible(task, cand, pos[rows], c[rows], s[rows])
-            both = escape_search_rows(start, speed, cones_r, cone_params, walls_ok)
-            vel, rej = both.velocity_mps, both.n_rejected
-            rule_r = np.where(m1_r, Rule.M1, Rule.M2).astype(np.int8)
-            boxed = np.flatnonzero(~both.found)  # no cone-free velocity that respects the walls
-            if boxed.size:
-                least = _least_bad(
-                    cand[boxed],
-                    used[boxed] & walls_ok[boxed],
-                    used[boxed].sum(axis=-1).astype(np.int64),
-                    Cones(*(a[boxed] for a in cones_r)),
-                )
-                vel[boxed] = least.velocity_mps
-                rej[boxed] = least.n_rejected
-                rule_r[boxed] = Rule.FALLBACK
-            cmd_b[rows] = vel
-            rule[rows] = rule_r
-            n_rej[rows] = rej
+    rule_of = _paper_rule if task.policy == "paper" else _combined_rule
+    rule_of(task, cone_params, f, cmd_b, rule, n_rej)
 
     new_dir = _unit(_turn(c, s, cmd_b), prev_dir)
     return TaskOutput(
@@ -407,3 +362,82 @@ def decide(
         wall=WallState(*(a.reshape(shape) for a in wall)),
         velocity_in_cones=in_cones.reshape(shape),
     )
+
+
+class _Flat(NamedTuple):
+    """What both rules read, per drone of the flat batch `(b, ...)`."""
+
+    pos: NDArray[np.float64]  #: own position NE
+    c: NDArray[np.float64]  #: cos, sin of the yaw (body -> NE)
+    s: NDArray[np.float64]
+    cn: NDArray[np.float64]  #: cos, sin of minus the yaw (NE -> body)
+    sn: NDArray[np.float64]
+    prev_dir: NDArray[np.float64]  #: previous command direction NE (unit)
+    prev_b: NDArray[np.float64]  #: it at the nominal speed, in the body frame
+    centre_dir: NDArray[np.float64]  #: towards the arena centre NE
+    m1: NDArray[np.bool_]  #: the wall rule acts
+    in_cones: NDArray[np.bool_]  #: the own velocity lies in a cone
+    cones: Cones
+
+
+def _paper_rule(
+    task: TaskParams, cone_params: ConeParams, f: _Flat, cmd_b: NDArray, rule: NDArray,
+    n_rej: NDArray,
+) -> None:  # fmt: skip
+    """Sec. 5.1: M1 over M2 (escape search from the previous command where the own velocity
+    is in a cone); writes the rows it decides into `cmd_b`, `rule`, `n_rej`."""
+    v_nom, m1 = task.v_nominal_mps, f.m1
+    rows = np.flatnonzero(f.in_cones & ~m1)
+    if rows.size:
+        res = escape_search_rows(
+            f.prev_b[rows],
+            np.full(rows.size, v_nom),
+            Cones(*(a[rows] for a in f.cones)),
+            cone_params,
+        )
+        cmd_b[rows] = res.velocity_mps
+        rule[rows] = np.where(res.found, Rule.M2, Rule.FALLBACK)
+        n_rej[rows] = res.n_rejected
+    if m1.any():
+        cmd_b[m1] = v_nom * _turn(f.cn[m1], f.sn[m1], f.centre_dir[m1])
+        rule[m1] = Rule.M1
+
+
+def _combined_rule(
+    task: TaskParams, cone_params: ConeParams, f: _Flat, cmd_b: NDArray, rule: NDArray,
+    n_rej: NDArray,
+) -> None:  # fmt: skip
+    """One search that respects walls and cones (from the centre direction when M1 acts);
+    boxed in, the wall-respecting candidate in the fewest cones. Writes as `_paper_rule`."""
+    v_nom, m1 = task.v_nominal_mps, f.m1
+    cmd_in_cones = inside_union(f.prev_b[:, None, :], f.cones)[:, 0]
+    rows = np.flatnonzero(m1 | f.in_cones | cmd_in_cones)
+    if not rows.size:
+        return
+    m1_r = m1[rows]
+    start = np.where(m1_r[:, None], f.centre_dir[rows], f.prev_dir[rows])
+    start = _turn(f.cn[rows], f.sn[rows], start)
+    speed = np.full(rows.size, v_nom)
+    cones_r = Cones(*(a[rows] for a in f.cones))
+    levels, valid = speed_levels(speed, cone_params)
+    m = cone_params.n_headings
+    cand = candidates(start, levels, math.radians(cone_params.step_deg), m)
+    used = np.repeat(valid, m, axis=-1)
+    walls_ok = _wall_admissible(task, cand, f.pos[rows], f.c[rows], f.s[rows])
+    both = escape_search_rows(start, speed, cones_r, cone_params, walls_ok)
+    vel, rej = both.velocity_mps, both.n_rejected
+    rule_r = np.where(m1_r, Rule.M1, Rule.M2).astype(np.int8)
+    boxed = np.flatnonzero(~both.found)  # no cone-free velocity that respects the walls
+    if boxed.size:
+        least = _least_bad(
+            cand[boxed],
+            used[boxed] & walls_ok[boxed],
+            used[boxed].sum(axis=-1).astype(np.int64),
+            Cones(*(a[boxed] for a in cones_r)),
+        )
+        vel[boxed] = least.velocity_mps
+        rej[boxed] = least.n_rejected
+        rule_r[boxed] = Rule.FALLBACK
+    cmd_b[rows] = vel
+    rule[rows] = rule_r
+    n_rej[rows] = rej

@@ -346,11 +346,7 @@ def _flight_time_bars(out: Path, summary: list[dict[str, Any]]) -> Path | None:
     for ax, team in zip(axes[0], teams, strict=True):
         _bars(ax, summary, variants, team)
     fig.suptitle("Mean flight time until collision (95 % interval), per configuration")
-    fig.tight_layout()
-    path = out / "flight_time_bars.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "flight_time_bars.png")
 
 
 def _bound_ratios(out: Path, summary: list[dict[str, Any]]) -> Path | None:
@@ -378,11 +374,7 @@ def _bound_ratios(out: Path, summary: list[dict[str, Any]]) -> Path | None:
     ax.set_ylabel("localization RMSE / PCRB")
     ax.set_title("Localization error over the posterior Cramer-Rao bound, after convergence")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = out / "pcrb.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "pcrb.png")
 
 
 def _density(out: Path, summary: list[dict[str, Any]]) -> Path:
@@ -404,11 +396,7 @@ def _density(out: Path, summary: list[dict[str, Any]]) -> Path:
         ax.grid(alpha=0.3)
     ax_ft.legend(fontsize=7)
     fig.suptitle("Flight time and coverage against airspace density")
-    fig.tight_layout()
-    path = out / "density.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "density.png")
 
 
 def _noise_case_studies(out: Path, summary: list[dict[str, Any]]) -> Path | None:
@@ -429,11 +417,7 @@ def _noise_case_studies(out: Path, summary: list[dict[str, Any]]) -> Path | None
     for ax, team in zip(axes[0], teams, strict=True):
         _bars(ax, sub, variants, team)
     fig.suptitle("Case studies: mean flight time per configuration")
-    fig.tight_layout()
-    path = out / "noise_case_studies.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "noise_case_studies.png")
 
 
 def _trajectories(
@@ -476,11 +460,7 @@ def _trajectories(
             fontsize=9,
         )
         ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    path = out / "trajectories.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "trajectories.png")
 
 
 @dataclass(frozen=True)
@@ -587,8 +567,14 @@ def _team_size(out: Path, rows: list[dict[str, Any]]) -> Path | None:
     fig.suptitle(
         "Against team size (95 % intervals: exact Poisson for the rate, normal for the mean)"
     )
+    return _save(fig, out / "team_size.png")
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Lay the figure out, write it as a PNG at `path`, free it; the path."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
-    path = out / "team_size.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

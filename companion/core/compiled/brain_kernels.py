@@ -92,6 +92,73 @@ def _start(x0, P0, z, turn, dist, dn, de, yaw, one_metre, pos_var, var_own):
 
 
 @njit(**_JIT)
+def _first_distance(init_d, has_rng, r_rng, has_rssi, r_rssi, pn, gamma, diag):
+    """A new filter's first range guess: `init_d`, else the UWB range, else the RSSI inverted
+    through the log-distance model, else 1 m; clipped to [0.1 m, the arena's diagonal]."""
+    if not math.isnan(init_d):
+        return init_d
+    if has_rng:
+        dist = r_rng
+    elif has_rssi:
+        dist = 10.0 ** ((pn - r_rssi) / (10.0 * gamma))
+    else:
+        dist = 1.0
+    if math.isnan(dist):
+        dist = 1.0
+    return min(max(dist, 0.1), max(diag, 0.1))
+
+
+@njit(**_JIT)
+def _copy(x_from, P_from, x_to, P_to):
+    """One filter's state and covariance copied element by element."""
+    for a in range(L.N_STATE):
+        x_to[a] = x_from[a]
+        for b in range(L.N_STATE):
+            P_to[a, b] = P_from[a, b]
+
+
+@njit(**_JIT)
+def _pick(K, score, was_reset):
+    """The best hypothesis of a slot and whether any was reset; a reset one's score becomes
+    the slot's worst first (it must earn its place). numpy's min and argmax: NaN wins, the
+    first maximum is taken."""
+    any_reset = False
+    for k in range(K):
+        any_reset |= was_reset[k]
+    if any_reset:
+        low = score[0]
+        for k in range(1, K):
+            if math.isnan(low):
+                break
+            if math.isnan(score[k]) or score[k] < low:
+                low = score[k]
+        for k in range(K):
+            if was_reset[k]:
+                score[k] = low
+    best = 0
+    for k in range(1, K):
+        if math.isnan(score[best]):
+            break
+        if score[k] > score[best] or math.isnan(score[k]):
+            best = k
+    return best, any_reset
+
+
+@njit(**_JIT)
+def _choose(K, row, x, P, hx, hP, hll, score, was_reset, gated_k):
+    """After a reception: the slot's estimate is its best hypothesis (`_pick`, scores kept);
+    (rows gated, reset) of the estimate's filter."""
+    if K == 1:
+        return gated_k[0], was_reset[0]
+    best, any_reset = _pick(K, score, was_reset)
+    for k in range(K):
+        hll[row, k] = score[k]
+    x[row] = hx[row, best]
+    P[row] = hP[row, best]
+    return gated_k[best], any_reset
+
+
+@njit(**_JIT)
 def _ingest_row(
     pars, own_var, q, centre, K, one_metre, turns, turning,
     x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
@@ -123,27 +190,13 @@ def _ingest_row(
     dn, de = direction_ne[drone, 0], direction_ne[drone, 1]
     if not one_metre and (math.isnan(dn) or math.isnan(de)):
         dn, de = _towards_centre(centre, o_n, o_e)
-    if math.isnan(init_d):
-        if has_rng:
-            dist = r_rng
-        elif has_rssi:
-            dist = 10.0 ** ((pn - r_rssi) / (10.0 * gamma))
-        else:
-            dist = 1.0
-        if math.isnan(dist):
-            dist = 1.0
-        dist = min(max(dist, 0.1), max(diag, 0.1))
-    else:
-        dist = init_d
+    dist = _first_distance(init_d, has_rng, r_rng, has_rssi, r_rssi, pn, gamma, diag)
     for k in range(K):
         if K == 1:
             xs, Ps = x[row], P[row]
         else:
             xs, Ps = hx[row, k], hP[row, k]
-        for a in range(L.N_STATE):
-            xp[a] = xs[a]
-            for b in range(L.N_STATE):
-                Pc[a, b] = Ps[a, b]
+        _copy(xs, Ps, xp, Pc)
         if not was_active:
             _start(xp, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
         elif turning:
@@ -166,10 +219,7 @@ def _ingest_row(
         bad = not healthy_one(xc, Pc, 1e4, 1e-6)
         if bad:
             _start(xc, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
-        for a in range(L.N_STATE):
-            xs[a] = xc[a]
-            for b in range(L.N_STATE):
-                Ps[a, b] = Pc[a, b]
+        _copy(xc, Pc, xs, Ps)
         gated_k[k] = g
         was_reset[k] = bad
         if K > 1:
@@ -177,34 +227,7 @@ def _ingest_row(
                 score[k] = hll[row, k] * math.exp(-dt / memory) + ll
             else:
                 score[k] = 0.0 + ll
-    if K == 1:
-        n_gated = gated_k[0]
-        any_reset = was_reset[0]
-    else:
-        any_reset = False
-        for k in range(K):
-            any_reset |= was_reset[k]
-        if any_reset:
-            low = score[0]
-            for k in range(1, K):  # numpy's min: NaN wins
-                if math.isnan(low):
-                    break
-                if math.isnan(score[k]) or score[k] < low:
-                    low = score[k]
-            for k in range(K):
-                if was_reset[k]:
-                    score[k] = low
-        best = 0
-        for k in range(1, K):  # numpy's argmax: the first maximum, NaN wins
-            if math.isnan(score[best]):
-                break
-            if score[k] > score[best] or math.isnan(score[k]):
-                best = k
-        for k in range(K):
-            hll[row, k] = score[k]
-        x[row] = hx[row, best]
-        P[row] = hP[row, best]
-        n_gated = gated_k[best]
+    n_gated, any_reset = _choose(K, row, x, P, hx, hP, hll, score, was_reset, gated_k)
     active[row] = True
     last_rx[row] = r_t
     s_ = seq % SEQ_MODULUS
@@ -371,6 +394,69 @@ def _combined(
 
 
 @njit(**_JIT)
+def _cone(
+    s, t_s, timeout, radius, eps, kappa, avoid, x, active, last_rx, margin, apex, ca, sa, ch,
+    use, rel_pos, rng_out, axis, alpha,
+):  # fmt: skip
+    """Slot `s`'s estimate extrapolated to `t_s` and its cone (eq. 8-12, widened by its
+    margin), written into the per-slot arrays."""
+    age = min(max(t_s - last_rx[s], 0.0), timeout) if active[s] else 0.0
+    rvx, rvy = x[s, VX_JRI], x[s, VY_JRI]
+    px = x[s, X] + (rvx - x[s, VX_I]) * age
+    py = x[s, Y] + (rvy - x[s, VY_I]) * age
+    dz = x[s, Z_J] - x[s, Z_I]
+    rho = math.sqrt(px**2 + py**2 + dz**2)
+    rel_pos[s, 0], rel_pos[s, 1] = px, py
+    rng_out[s] = rho
+    r = max(rho, 1e-6)
+    a = 2.0 * math.atan(max(2.0 * radius + margin[s] + r + eps, 0.0) / (kappa * r))
+    alpha[s] = a
+    ax = math.atan2(py, px)
+    axis[s] = ax
+    apex[s, 0], apex[s, 1] = rvx, rvy
+    ca[s], sa[s], ch[s] = math.cos(ax), math.sin(ax), math.cos(0.5 * a)
+    use[s] = active[s] and avoid
+
+
+@njit(**_JIT)
+def _nearest_wall(pn, pe, vn, ve, verts, inward):
+    """The wall rule's input (task.wall_state): the distance to the nearest edge and the
+    velocity along its inward normal (negative: approaching it)."""
+    best_e = 0
+    dmin = (pn - verts[0, 0]) * inward[0, 0] + (pe - verts[0, 1]) * inward[0, 1]
+    for e in range(1, verts.shape[0]):
+        de = (pn - verts[e, 0]) * inward[e, 0] + (pe - verts[e, 1]) * inward[e, 1]
+        if de < dmin:
+            dmin, best_e = de, e
+    return dmin, vn * inward[best_e, 0] + ve * inward[best_e, 1]
+
+
+@njit(**_JIT)
+def _escape(cx, cy, v_nom, max_esc, sched, turn_c, turn_s, base, n_slots, use, apex, ca, sa, ch):
+    """The paper's escape search (M2) from the command (cx, cy): the first candidate outside
+    every cone, speed level by level; (command, rule, rejected); stop (FALLBACK) if none."""
+    nrm = math.hypot(cx, cy)
+    if nrm > 1e-12:
+        ux, uy = cx / max(nrm, 1e-12), cy / max(nrm, 1e-12)
+    else:
+        ux, uy = 1.0, 0.0
+    s0 = min(v_nom, max_esc)
+    rej = 0
+    for lv in range(sched.shape[0] + 1):
+        speed = _speed_level(lv, sched, s0, max_esc)
+        if speed < 0.0:  # a level not above the desired speed, or above the cap
+            continue
+        for k in range(turn_c.shape[0]):
+            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
+            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            if _in_union(tx, ty, base, n_slots, use, apex, ca, sa, ch):
+                rej += 1
+            else:
+                return tx, ty, 2, rej
+    return 0.0, 0.0, 3, rej
+
+
+@njit(**_JIT)
 def decide(
     pars, verts, inward, centre, sched, turn_c, turn_s, t_s, combined,
     x, active, last_rx, direction_ne, margin,
@@ -393,24 +479,9 @@ def decide(
     ch = np.empty(n_s)
     use = np.empty(n_s, dtype=np.bool_)
     near = np.empty(verts.shape[0], dtype=np.bool_)
-    m = turn_c.shape[0]
     for s in range(n_s):
-        age = min(max(t_s - last_rx[s], 0.0), timeout) if active[s] else 0.0
-        rvx, rvy = x[s, VX_JRI], x[s, VY_JRI]
-        px = x[s, X] + (rvx - x[s, VX_I]) * age
-        py = x[s, Y] + (rvy - x[s, VY_I]) * age
-        dz = x[s, Z_J] - x[s, Z_I]
-        rho = math.sqrt(px**2 + py**2 + dz**2)
-        rel_pos[s, 0], rel_pos[s, 1] = px, py
-        rng_out[s] = rho
-        r = max(rho, 1e-6)
-        a = 2.0 * math.atan(max(2.0 * radius + margin[s] + r + eps, 0.0) / (kappa * r))
-        alpha[s] = a
-        ax = math.atan2(py, px)
-        axis[s] = ax
-        apex[s, 0], apex[s, 1] = rvx, rvy
-        ca[s], sa[s], ch[s] = math.cos(ax), math.sin(ax), math.cos(0.5 * a)
-        use[s] = active[s] and avoid
+        _cone(s, t_s, timeout, radius, eps, kappa, avoid, x, active, last_rx, margin, apex, ca,
+              sa, ch, use, rel_pos, rng_out, axis, alpha)  # fmt: skip
     for dr in range(n_drones):
         base = dr * n_slots
         yaw, pn, pe = o_yaw[dr], o_n[dr], o_e[dr]
@@ -422,14 +493,7 @@ def decide(
         cn, sn = math.cos(-yaw), math.sin(-yaw)
         vbx, vby = o_vx[dr], o_vy[dr]
         vn, ve = c * vbx - s * vby, s * vbx + c * vby
-        # wall rule (task.wall_state): the nearest edge, approached?
-        best_e = 0
-        dmin = (pn - verts[0, 0]) * inward[0, 0] + (pe - verts[0, 1]) * inward[0, 1]
-        for e in range(1, verts.shape[0]):
-            de = (pn - verts[e, 0]) * inward[e, 0] + (pe - verts[e, 1]) * inward[e, 1]
-            if de < dmin:
-                dmin, best_e = de, e
-        rate = vn * inward[best_e, 0] + ve * inward[best_e, 1]
+        dmin, rate = _nearest_wall(pn, pe, vn, ve, verts, inward)
         m1 = dmin < d_safe and rate < 0
         wall_d[dr] = dmin
         inc = _in_union(vbx, vby, base, n_slots, use, apex, ca, sa, ch)
@@ -445,35 +509,11 @@ def decide(
                 turn_s,
             )  # fmt: skip
         else:
-            if inc and not m1:
-                # escape search from the previous command at the nominal speed
-                nrm = math.hypot(cx, cy)
-                if nrm > 1e-12:
-                    ux, uy = cx / max(nrm, 1e-12), cy / max(nrm, 1e-12)
-                else:
-                    ux, uy = 1.0, 0.0
-                s0 = min(v_nom, max_esc)
-                found = False
-                for lv in range(sched.shape[0] + 1):
-                    speed = _speed_level(lv, sched, s0, max_esc)
-                    if speed < 0.0:  # a level not above the desired speed, or above the cap
-                        continue
-                    for k in range(m):
-                        tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-                        ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
-                        if _in_union(tx, ty, base, n_slots, use, apex, ca, sa, ch):
-                            rej += 1
-                        else:
-                            found = True
-                            cx, cy = tx, ty
-                            break
-                    if found:
-                        break
-                if found:
-                    rl = 2
-                else:
-                    rl = 3
-                    cx, cy = 0.0, 0.0
+            if inc and not m1:  # escape search from the previous command at the nominal speed
+                cx, cy, rl, rej = _escape(
+                    cx, cy, v_nom, max_esc, sched, turn_c, turn_s, base, n_slots, use, apex, ca,
+                    sa, ch,
+                )  # fmt: skip
             if m1:
                 tn, te = _towards_centre(centre, pn, pe)
                 cx = v_nom * (cn * tn - sn * te)
@@ -488,6 +528,24 @@ def decide(
             f = limit / max(speed, 1e-12)
             cx, cy = cx * f, cy * f
         cmd[dr, 0], cmd[dr, 1] = cx, cy
+
+
+@njit(**_JIT)
+def _unpack(cf, opts):
+    """`step_one`'s packed constants as their arrays (views of `cf`, by `layout`'s names)."""
+    nt, n_sched, m = opts[L.OP_N_TURNS], opts[L.OP_N_SPEEDS], opts[L.OP_N_HEADINGS]
+    o = L.CF_TAIL
+    return (
+        cf[L.CF_INGEST : L.CF_INGEST + L.N_INGEST],
+        cf[L.CF_DECIDE : L.CF_DECIDE + L.N_DECIDE],
+        cf[L.CF_OWN_VAR : L.CF_OWN_VAR + L.N_OWN_MEAS],
+        cf[L.CF_Q : L.CF_Q + L.N_STATE],
+        cf[L.CF_CENTRE : L.CF_CENTRE + 2],
+        cf[o : o + nt],
+        cf[o + nt : o + nt + n_sched],
+        cf[o + nt + n_sched : o + nt + n_sched + m],
+        cf[o + nt + n_sched + m : o + nt + n_sched + 2 * m],
+    )
 
 
 @njit(**_JIT)
@@ -506,19 +564,7 @@ def step_one(
     vertices and inward normals."""
     K, one_metre = opts[L.OP_K], opts[L.OP_ONE_METRE] != 0
     turning, combined = opts[L.OP_TURNING] != 0, opts[L.OP_COMBINED] != 0
-    nt, n_sched, m = opts[L.OP_N_TURNS], opts[L.OP_N_SPEEDS], opts[L.OP_N_HEADINGS]
-    pars = cf[L.CF_INGEST : L.CF_INGEST + L.N_INGEST]
-    dpars = cf[L.CF_DECIDE : L.CF_DECIDE + L.N_DECIDE]
-    own_var = cf[L.CF_OWN_VAR : L.CF_OWN_VAR + L.N_OWN_MEAS]
-    q = cf[L.CF_Q : L.CF_Q + L.N_STATE]
-    centre = cf[L.CF_CENTRE : L.CF_CENTRE + 2]
-    o = L.CF_TAIL
-    turns = cf[o : o + nt]
-    o += nt
-    sched = cf[o : o + n_sched]
-    o += n_sched
-    turn_c = cf[o : o + m]
-    turn_s = cf[o + m : o + 2 * m]
+    pars, dpars, own_var, q, centre, turns, sched, turn_c, turn_s = _unpack(cf, opts)
     t_s = inp[L.OWN_T]
     timeout = pars[L.IN_TIMEOUT]
     n_s = active.shape[0]
@@ -567,11 +613,10 @@ def step_one(
         rel_pos, rng, axis, alpha,
     )  # fmt: skip
     for s in range(n_s):
-        out_slot[s, L.SL_REL_X], out_slot[s, L.SL_REL_Y] = rel_pos[s, 0], rel_pos[s, 1]
-        out_slot[s, L.SL_RANGE], out_slot[s, L.SL_BEARING] = rng[s], axis[s]
-        out_slot[s, L.SL_ALPHA] = alpha[s]
-        out_slot[s, L.SL_VEL_X], out_slot[s, L.SL_VEL_Y] = x[s, VX_JRI], x[s, VY_JRI]
-        out_slot[s, L.SL_LAST_RX] = last_rx[s]
+        row = out_slot[s]
+        row[L.SL_REL_X], row[L.SL_REL_Y], row[L.SL_RANGE] = rel_pos[s, 0], rel_pos[s, 1], rng[s]
+        row[L.SL_BEARING], row[L.SL_ALPHA], row[L.SL_LAST_RX] = axis[s], alpha[s], last_rx[s]
+        row[L.SL_VEL_X], row[L.SL_VEL_Y] = x[s, VX_JRI], x[s, VY_JRI]
     out_f[L.OF_CMD_X], out_f[L.OF_CMD_Y] = cmd[0, 0], cmd[0, 1]
     out_i[L.OI_RULE], out_i[L.OI_REJECTED] = rule[0], n_rej[0]
     out_i[L.OI_IN_CONES] = 1 if in_c[0] else 0
