@@ -11,7 +11,7 @@ by a margin added to the combined radius in eq. 12, n sigma of the estimate's sp
 line of sight (`uncertainty_margin_m`), capped: a neighbour the filter is unsure of gets a wider
 cone. `ConeParams.plausible_nats` (with several hypotheses per neighbour) adds a cone around
 every hypothesis still nearly as likely as the best one (the Brain builds those, see
-`brain.decide_step`).
+`reference.decide_step`).
 
 The escape search (sec. 4.1) starts from the desired direction and turns clockwise seen from
 above (heading increases: `frames.rotate` by +angle) in fixed steps, over a whole turn, at the

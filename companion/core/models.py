@@ -296,8 +296,26 @@ def _range_parts(x: NDArray[np.float64]):
     return np.sqrt(rho2), rho2, px, py, dz
 
 
+class _OneRange(_Linearised):
+    """Mixin of the one-row range measurements: one row, no angle, the variance of `_sigma`."""
+
+    __slots__ = ()
+
+    @property
+    def ndim_meas(self) -> int:
+        return 1
+
+    @property
+    def noise_var(self) -> NDArray[np.float64]:
+        return np.array([self._sigma**2])  # type: ignore[attr-defined]
+
+    @property
+    def angle_rows(self) -> tuple[int, ...]:
+        return ()
+
+
 @dataclass(frozen=True, slots=True)
-class RssiModel(_Linearised):
+class RssiModel(_OneRange):
     """Eq. 3, log-distance: S = Pn - 10 gamma log10(range), Gaussian noise sigma (dB).
 
     Paper defaults: Pn = -63 dB at 1 m, gamma = 2 (free space), sigma_m = 5 dB.
@@ -312,16 +330,8 @@ class RssiModel(_Linearised):
             raise ValueError(f"RSSI model needs gamma > 0 and sigma_dbm > 0: {self}")
 
     @property
-    def ndim_meas(self) -> int:
-        return 1
-
-    @property
-    def noise_var(self) -> NDArray[np.float64]:
-        return np.array([self.sigma_dbm**2])
-
-    @property
-    def angle_rows(self) -> tuple[int, ...]:
-        return ()
+    def _sigma(self) -> float:
+        return self.sigma_dbm
 
     def rssi_dbm(self, distance_m: ArrayLike) -> NDArray[np.float64]:
         """The model's RSSI at a distance (no noise)."""
@@ -342,7 +352,7 @@ class RssiModel(_Linearised):
 
 
 @dataclass(frozen=True, slots=True)
-class UwbRangeModel(_Linearised):
+class UwbRangeModel(_OneRange):
     """A direct two-way-ranging measurement of eq. 1 (UWB), Gaussian noise sigma (m)."""
 
     sigma_m: float = 0.1
@@ -352,16 +362,8 @@ class UwbRangeModel(_Linearised):
             raise ValueError(f"UWB range model needs sigma_m > 0: {self}")
 
     @property
-    def ndim_meas(self) -> int:
-        return 1
-
-    @property
-    def noise_var(self) -> NDArray[np.float64]:
-        return np.array([self.sigma_m**2])
-
-    @property
-    def angle_rows(self) -> tuple[int, ...]:
-        return ()
+    def _sigma(self) -> float:
+        return self.sigma_m
 
     def linearise(self, x: NDArray[np.float64]) -> Linearisation:
         rho, _, px, py, dz = _range_parts(x)

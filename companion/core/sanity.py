@@ -103,11 +103,7 @@ def own_state_codes(
     for a in (vx, vy, yaw, h, n, e, t, rate):
         finite &= np.isfinite(a)
     with np.errstate(invalid="ignore", over="ignore"):
-        checks = [
-            (_NOT_FINITE, ~finite),
-            (_SPEED, np.hypot(vx, vy) > limits.max_speed_mps),
-            (_HEIGHT, (h < limits.min_height_m) | (h > limits.max_height_m)),
-            (_YAW, np.abs(yaw) > limits.max_abs_yaw_rad),
+        checks = _motion_checks(finite, vx, vy, yaw, h, limits) + [
             (_YAW_RATE, np.abs(rate) > limits.max_abs_yaw_rate_radps),
             (_POSITION, np.maximum(np.abs(n), np.abs(e)) > limits.max_abs_position_m),
             (_BACKWARDS, t < last),
@@ -132,12 +128,7 @@ def message_codes(
     shape = np.broadcast_shapes(vx.shape, vy.shape, yaw.shape, h.shape)
     finite = np.isfinite(vx) & np.isfinite(vy) & np.isfinite(yaw) & np.isfinite(h)
     with np.errstate(invalid="ignore", over="ignore"):
-        checks = [
-            (_NOT_FINITE, ~finite),
-            (_SPEED, np.hypot(vx, vy) > limits.max_speed_mps),
-            (_HEIGHT, (h < limits.min_height_m) | (h > limits.max_height_m)),
-            (_YAW, np.abs(yaw) > limits.max_abs_yaw_rad),
-        ]
+        checks = _motion_checks(finite, vx, vy, yaw, h, limits)
     return _first_failure(checks, shape)
 
 
@@ -235,3 +226,20 @@ def measurement_problem(
     if rng < 0 or rng > limits.max_range_m:
         return "range"
     return None
+
+
+def _motion_checks(
+    finite: NDArray[np.bool_],
+    vx: NDArray[np.float64],
+    vy: NDArray[np.float64],
+    yaw: NDArray[np.float64],
+    h: NDArray[np.float64],
+    limits: SanityLimits,
+) -> list[tuple[int, NDArray[np.bool_]]]:
+    """The checks own states and messages share, in order: finite, speed, height, yaw."""
+    return [
+        (_NOT_FINITE, ~finite),
+        (_SPEED, np.hypot(vx, vy) > limits.max_speed_mps),
+        (_HEIGHT, (h < limits.min_height_m) | (h > limits.max_height_m)),
+        (_YAW, np.abs(yaw) > limits.max_abs_yaw_rad),
+    ]

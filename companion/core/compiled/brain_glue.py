@@ -179,7 +179,7 @@ def _ingest(c: _Consts, params, state, own, rx, inplace: bool = False):
 
     `inplace=True` (a single `Brain`, which owns its state arrays) lets the kernel update the
     state's arrays where they stand instead of copies: the same numbers (the kernel only writes
-    the rows it accepts), without copying every filter (at K = 8 and 10 slots, 64 kB) per call.
+    the rows it accepts), without copying every filter per call.
     """
     shape = state.active.shape
     batch = shape[:-1]

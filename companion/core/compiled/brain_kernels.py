@@ -56,7 +56,8 @@ def _towards_centre(centre, pn, pe):
 
 @njit(**_JIT)
 def _start(x0, P0, z, turn, dist, dn, de, yaw, one_metre, pos_var, var_own):
-    """`brain._initial_rows` + `ekf.initial_state` for one filter, into x0 (10,), P0 (10, 10)."""
+    """`reference._initial_rows` + `ekf.initial_state` for one filter, into x0 (N_STATE,) and
+    P0 (N_STATE, N_STATE)."""
     a = z[4] - z[5]
     c, s = math.cos(a), math.sin(a)
     x0[VX_I] = z[0]
@@ -166,7 +167,7 @@ def _ingest_row(
     seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
     z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
 ):  # fmt: skip
-    """One reception of one slot (`brain.ingest`'s work for one row), state updated in place.
+    """One reception of one slot (`reference.ingest`'s work for one row), state updated in place.
 
     Returns (status, rows gated, reset): status 0 = ignored (duplicate / older), 1 = accepted,
     2 = accepted by a free slot (a new neighbour). `pars`: see `ingest`; the rest is scratch."""
@@ -260,7 +261,7 @@ def ingest(
     received, seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
     accepted, ignored, created, n_gated, reset,
 ):  # fmt: skip
-    """`brain.ingest` for every drone and slot (see there); `pars` holds the scalars named
+    """`reference.ingest` for every drone and slot (see there); `pars` holds the scalars named
     `layout.IN_*`. With `turning` the filters predict with
     the own yaw rate `o_rate` (`models.TurningProcessModel`); else `o_rate` is not read."""
     n_slots = active.shape[0] // o_vx.shape[0]
@@ -341,6 +342,12 @@ def _n_inside(vx, vy, base, n_slots, use, apex, ca, sa, ch):
 
 
 @njit(**_JIT)
+def _turned(speed, c, s, ux, uy):
+    """The unit direction (ux, uy) turned by the angle of cos c, sin s, at `speed`."""
+    return speed * (c * ux - s * uy), speed * (s * ux + c * uy)
+
+
+@njit(**_JIT)
 def _combined(
     m1, inc, cx, cy, pdn, pde, pn, pe, c, s, cn, sn, base, n_slots, use, apex, ca, sa, ch,
     centre, verts, inward, near, v_nom, d_safe, max_esc, sched, turn_c, turn_s,
@@ -369,8 +376,7 @@ def _combined(
         if speed < 0.0:  # a level not above the desired speed, or above the cap
             continue
         for k in range(m):
-            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            tx, ty = _turned(speed, turn_c[k], turn_s[k], ux, uy)
             if _walls_ok(tx, ty, c, s, near, inward) and not _in_union(
                 tx, ty, base, n_slots, use, apex, ca, sa, ch
             ):
@@ -384,8 +390,7 @@ def _combined(
         if speed < 0.0:  # a level not above the desired speed, or above the cap
             continue
         for k in range(m):
-            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            tx, ty = _turned(speed, turn_c[k], turn_s[k], ux, uy)
             if _walls_ok(tx, ty, c, s, near, inward):
                 n_in = _n_inside(tx, ty, base, n_slots, use, apex, ca, sa, ch)
                 if best < 0 or n_in < best:
@@ -447,8 +452,7 @@ def _escape(cx, cy, v_nom, max_esc, sched, turn_c, turn_s, base, n_slots, use, a
         if speed < 0.0:  # a level not above the desired speed, or above the cap
             continue
         for k in range(turn_c.shape[0]):
-            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            tx, ty = _turned(speed, turn_c[k], turn_s[k], ux, uy)
             if _in_union(tx, ty, base, n_slots, use, apex, ca, sa, ch):
                 rej += 1
             else:
@@ -463,7 +467,7 @@ def decide(
     o_vx, o_vy, o_yaw, o_n, o_e,
     cmd, rule, new_dir, n_rej, wall_d, in_cones, rel_pos, rng_out, axis, alpha,
 ):  # fmt: skip
-    """`brain.decide_step` with the "paper" or (`combined`) the "combined" policy for every
+    """`reference.decide_step` with the "paper" or (`combined`) the "combined" policy for every
     drone; `pars` holds the scalars named `layout.DE_*`; `margin` (per slot, m) widens each
     cone as if the two radii were that much larger (eq. 12: 2r + margin; zeros: the paper's
     cones)."""

@@ -17,7 +17,19 @@ import numpy as np
 from numba import njit
 
 from companion.core.models import RANGE_EPS_M
-from companion.core.state import PSI_I, PSI_J, VX_I, VX_JRI, VY_I, VY_JRI, Z_I, Z_J, X, Y
+from companion.core.state import (
+    N_STATE,
+    PSI_I,
+    PSI_J,
+    VX_I,
+    VX_JRI,
+    VY_I,
+    VY_JRI,
+    Z_I,
+    Z_J,
+    X,
+    Y,
+)
 
 KIND_OWN, KIND_RSSI, KIND_UWB = 0, 1, 2
 _TWO_PI = 2.0 * math.pi
@@ -35,13 +47,13 @@ def predict_one(xp, Pc, dt, q):
     """In place: [P x] <- F [P x], P <- P F^T, then P += Q (the fused path's order)."""
     xp[X] += (xp[VX_JRI] - xp[VX_I]) * dt
     xp[Y] += (xp[VY_JRI] - xp[VY_I]) * dt
-    for b in range(10):
+    for b in range(N_STATE):
         Pc[X, b] += (Pc[VX_JRI, b] - Pc[VX_I, b]) * dt
         Pc[Y, b] += (Pc[VY_JRI, b] - Pc[VY_I, b]) * dt
-    for a in range(10):
+    for a in range(N_STATE):
         Pc[a, X] += (Pc[a, VX_JRI] - Pc[a, VX_I]) * dt
         Pc[a, Y] += (Pc[a, VY_JRI] - Pc[a, VY_I]) * dt
-    for a in range(10):
+    for a in range(N_STATE):
         Pc[a, a] += q[a]
 
 
@@ -50,12 +62,12 @@ def predict_turning_one(xp, Pc, dt, omega, q, F, A):
     """In place: `models.TurningProcessModel` by dt with the own yaw rate `omega` (the
     neighbour's taken as 0): x <- F x, psi_i += omega dt; P <- F P F^T, symmetrised, + Q.
 
-    The operations of `brain._turning_predict` (F built as `TurningProcessModel.jacobian`);
+    The operations of `reference._turning_predict` (F built as `TurningProcessModel.jacobian`);
     `F` and `A` are (10, 10) scratch."""
     th = omega * dt
     c, s = math.cos(th), math.sin(th)
-    for a in range(10):
-        for b in range(10):
+    for a in range(N_STATE):
+        for b in range(N_STATE):
             F[a, b] = 0.0
         F[a, a] = 1.0
     for a, b in ((X, Y), (VX_I, VY_I), (VX_JRI, VY_JRI)):
@@ -64,28 +76,28 @@ def predict_turning_one(xp, Pc, dt, omega, q, F, A):
     F[Y, VX_I], F[Y, VY_I] = 1.0 * dt * s, -1.0 * dt * c
     F[X, VX_JRI], F[X, VY_JRI] = dt * c, dt * s
     F[Y, VX_JRI], F[Y, VY_JRI] = -dt * s, dt * c
-    for a in range(10):  # x <- F x (A's first row as the scratch vector)
+    for a in range(N_STATE):  # x <- F x (A's first row as the scratch vector)
         acc = 0.0
-        for b in range(10):
+        for b in range(N_STATE):
             acc += F[a, b] * xp[b]
         A[0, a] = acc
-    for a in range(10):
+    for a in range(N_STATE):
         xp[a] = A[0, a]
     xp[PSI_I] += omega * dt
-    for a in range(10):  # A = F P
-        for b in range(10):
+    for a in range(N_STATE):  # A = F P
+        for b in range(N_STATE):
             acc = 0.0
-            for k in range(10):
+            for k in range(N_STATE):
                 acc += F[a, k] * Pc[k, b]
             A[a, b] = acc
-    for a in range(10):  # P = A F^T
-        for b in range(10):
+    for a in range(N_STATE):  # P = A F^T
+        for b in range(N_STATE):
             acc = 0.0
-            for k in range(10):
+            for k in range(N_STATE):
                 acc += A[a, k] * F[b, k]
             Pc[a, b] = acc
-    for a in range(10):
-        for b in range(a + 1, 10):
+    for a in range(N_STATE):
+        for b in range(a + 1, N_STATE):
             m = 0.5 * (Pc[a, b] + Pc[b, a])
             Pc[a, b] = m
             Pc[b, a] = m
@@ -93,26 +105,33 @@ def predict_turning_one(xp, Pc, dt, omega, q, F, A):
 
 
 @njit(**_JIT)
-def _apply_unit(xc, xp, Pc, u, col, e, r, gate):
-    """One unit row (h = e_col): returns 1 if the gate dropped it, else applies it."""
-    for a in range(10):
-        u[a] = Pc[a, col]
-    neg_y = e + (xc[col] - xp[col])
-    s = u[col] + r
+def _apply(xc, Pc, u, neg_y, s, gate):
+    """The update by one scalar row, given u = P h^T, the negated innovation and its variance
+    s = h P h^T + r: 1 if the gate drops it, else 0 (applied in place)."""
     if gate < math.inf and not (neg_y * neg_y <= gate * s):
         return 1
-    for a in range(10):
+    for a in range(N_STATE):
         k = u[a] / s
         xc[a] -= k * neg_y
-        for b in range(10):
+        for b in range(N_STATE):
             Pc[a, b] -= k * u[b]
     return 0
 
 
 @njit(**_JIT)
+def _apply_unit(xc, xp, Pc, u, col, e, r, gate):
+    """One unit row (h = e_col): returns 1 if the gate dropped it, else applies it."""
+    for a in range(N_STATE):
+        u[a] = Pc[a, col]
+    neg_y = e + (xc[col] - xp[col])
+    s = u[col] + r
+    return _apply(xc, Pc, u, neg_y, s, gate)
+
+
+@njit(**_JIT)
 def _apply_general(xc, xp, Pc, u, c0, c1, c2, c3, h0, h1, h2, h3, e, r, gate):
     """One row touching four columns with coefficients h0..h3: 1 if gated, else applies it."""
-    for a in range(10):
+    for a in range(N_STATE):
         u[a] = h0 * Pc[a, c0] + h1 * Pc[a, c1] + h2 * Pc[a, c2] + h3 * Pc[a, c3]
     hu = h0 * u[c0] + h1 * u[c1] + h2 * u[c2] + h3 * u[c3]
     dx = (
@@ -123,14 +142,7 @@ def _apply_general(xc, xp, Pc, u, c0, c1, c2, c3, h0, h1, h2, h3, e, r, gate):
     )
     neg_y = e + dx
     s = hu + r
-    if gate < math.inf and not (neg_y * neg_y <= gate * s):
-        return 1
-    for a in range(10):
-        k = u[a] / s
-        xc[a] -= k * neg_y
-        for b in range(10):
-            Pc[a, b] -= k * u[b]
-    return 0
+    return _apply(xc, Pc, u, neg_y, s, gate)
 
 
 @njit(**_JIT)
@@ -204,36 +216,36 @@ def update_one(xc, xp, Pc, u, i, kinds, zs, masks, gates, pars, rvars):
 @njit(**_JIT)
 def step_bank(x, P, dt, has_dt, q, kinds, zs, masks, gates, pars, rvars, x_out, P_out, n_gated):
     """Predict (when `has_dt`) and update every filter of a flat bank into the outputs."""
-    xp = np.empty(10)
-    xc = np.empty(10)
-    u = np.empty(10)
-    Pc = np.empty((10, 10))
+    xp = np.empty(N_STATE)
+    xc = np.empty(N_STATE)
+    u = np.empty(N_STATE)
+    Pc = np.empty((N_STATE, N_STATE))
     for i in range(x.shape[0]):
-        for a in range(10):
+        for a in range(N_STATE):
             xp[a] = x[i, a]
-            for b in range(10):
+            for b in range(N_STATE):
                 Pc[a, b] = P[i, a, b]
         if has_dt:
             predict_one(xp, Pc, dt[i], q)
-        for a in range(10):
+        for a in range(N_STATE):
             xc[a] = xp[a]
         n_gated[i] = update_one(xc, xp, Pc, u, i, kinds, zs, masks, gates, pars, rvars)
-        for a in range(10):
+        for a in range(N_STATE):
             x_out[i, a] = xc[a]
-            for b in range(10):
+            for b in range(N_STATE):
                 P_out[i, a, b] = Pc[a, b]
 
 
 @njit(**_JIT)
 def healthy_one(x, P, max_var, sym_rtol):
     """`ekf._healthy` for one filter (same operations, so the same verdict to the bit)."""
-    for a in range(10):
+    for a in range(N_STATE):
         if not math.isfinite(x[a]):
             return False
     dmax = -math.inf
-    sd = np.empty(10)
+    sd = np.empty(N_STATE)
     root = math.sqrt(1.0 + sym_rtol)
-    for a in range(10):
+    for a in range(N_STATE):
         d = P[a, a]
         if not (d > 0 and d <= max_var):
             return False
@@ -241,8 +253,8 @@ def healthy_one(x, P, max_var, sym_rtol):
         if d > dmax:
             dmax = d
     asym = 0.0
-    for a in range(10):
-        for b in range(10):
+    for a in range(N_STATE):
+        for b in range(N_STATE):
             if not (abs(P[a, b]) <= sd[a] * sd[b]):
                 return False
             g = abs(P[a, b] - P[b, a])
