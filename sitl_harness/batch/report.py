@@ -336,17 +336,11 @@ def _teams(summary: list[dict[str, Any]]) -> list[int]:
 
 
 def _flight_time_bars(out: Path, summary: list[dict[str, Any]]) -> Path | None:
-    import matplotlib.pyplot as plt
-
     variants = _main_variants(summary)
     if not variants:
         return None
-    teams = _teams(summary)
-    fig, axes = plt.subplots(1, len(teams), figsize=(6 * len(teams), 4), squeeze=False)
-    for ax, team in zip(axes[0], teams, strict=True):
-        _bars(ax, summary, variants, team)
-    fig.suptitle("Mean flight time until collision (95 % interval), per configuration")
-    return _save(fig, out / "flight_time_bars.png")
+    title = "Mean flight time until collision (95 % interval), per configuration"
+    return _bars_per_team(summary, variants, title, out / "flight_time_bars.png")
 
 
 def _bound_ratios(out: Path, summary: list[dict[str, Any]]) -> Path | None:
@@ -400,8 +394,6 @@ def _density(out: Path, summary: list[dict[str, Any]]) -> Path:
 
 
 def _noise_case_studies(out: Path, summary: list[dict[str, Any]]) -> Path | None:
-    import matplotlib.pyplot as plt
-
     main = _main_variants(summary)
     studies = [v for v in dict.fromkeys(s["variant"] for s in summary) if v not in main]
     if not studies:
@@ -412,12 +404,8 @@ def _noise_case_studies(out: Path, summary: list[dict[str, Any]]) -> Path | None
     variants = reference + studies
     study_configs = {s["config"] for s in summary if s["variant"] in studies}
     sub = [s for s in summary if s["config"] in study_configs]
-    teams = _teams(sub)
-    fig, axes = plt.subplots(1, len(teams), figsize=(6 * len(teams), 4), squeeze=False)
-    for ax, team in zip(axes[0], teams, strict=True):
-        _bars(ax, sub, variants, team)
-    fig.suptitle("Case studies: mean flight time per configuration")
-    return _save(fig, out / "noise_case_studies.png")
+    title = "Case studies: mean flight time per configuration"
+    return _bars_per_team(sub, variants, title, out / "noise_case_studies.png")
 
 
 def _trajectories(
@@ -578,3 +566,15 @@ def _save(fig: Any, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _bars_per_team(summary: list[dict], variants: list[str], title: str, path: Path) -> Path:
+    """One panel of flight-time bars per team size (`_bars`), side by side, saved at `path`."""
+    import matplotlib.pyplot as plt
+
+    teams = _teams(summary)
+    fig, axes = plt.subplots(1, len(teams), figsize=(6 * len(teams), 4), squeeze=False)
+    for ax, team in zip(axes[0], teams, strict=True):
+        _bars(ax, summary, variants, team)
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -16,20 +16,9 @@ import math
 import numpy as np
 from numba import njit
 
+from companion.core.compiled.layout import N_STATE
 from companion.core.models import RANGE_EPS_M
-from companion.core.state import (
-    N_STATE,
-    PSI_I,
-    PSI_J,
-    VX_I,
-    VX_JRI,
-    VY_I,
-    VY_JRI,
-    Z_I,
-    Z_J,
-    X,
-    Y,
-)
+from companion.core.state import PSI_I, PSI_J, VX_I, VX_JRI, VY_I, VY_JRI, Z_I, Z_J, X, Y
 
 KIND_OWN, KIND_RSSI, KIND_UWB = 0, 1, 2
 _TWO_PI = 2.0 * math.pi
@@ -181,18 +170,22 @@ def own_rows(xc, xp, Pc, u, z, rvar, gate):
 
 
 @njit(**_JIT)
-def range_row(xc, xp, Pc, u, kind, pn, gamma, r, z, gate):
-    """One RSSI (eq. 3) or UWB range row of one filter: 1 if gated, else applies it."""
-    px, py = xp[X], xp[Y]
-    dz = xp[Z_J] - xp[Z_I]
+def _range_h(x, kind, pn, gamma):
+    """A range row at `x`: (px, py, dz, h, k), h the predicted RSSI (eq. 3) or range (eq. 1)
+    and k the factor of its Jacobian (dh/dp = k * (px, py, dz, -dz))."""
+    px, py = x[X], x[Y]
+    dz = x[Z_J] - x[Z_I]
     rho2 = px * px + py * py + dz * dz + _EPS2
     rho = math.sqrt(rho2)
     if kind == KIND_RSSI:
-        h = pn - 10.0 * gamma * math.log10(rho)
-        k = (-10.0 * gamma / _LN10) / rho2
-    else:
-        h = rho
-        k = 1.0 / rho
+        return px, py, dz, pn - 10.0 * gamma * math.log10(rho), (-10.0 * gamma / _LN10) / rho2
+    return px, py, dz, rho, 1.0 / rho
+
+
+@njit(**_JIT)
+def range_row(xc, xp, Pc, u, kind, pn, gamma, r, z, gate):
+    """One RSSI (eq. 3) or UWB range row of one filter: 1 if gated, else applies it."""
+    px, py, dz, h, k = _range_h(xp, kind, pn, gamma)
     kdz = k * dz
     return _apply_general(xc, xp, Pc, u, X, Y, Z_J, Z_I, k * px, k * py, kdz, -kdz, h - z, r, gate)
 
@@ -272,16 +265,7 @@ def healthy_bank(x, P, max_var, sym_rtol, good):
 @njit(**_JIT)
 def range_loglik_one(x, P, kind, pn, gamma, r, z):
     """ln N(z; h(x), h P h^T + r) of one scalar range row (RSSI or UWB) at (x, P)."""
-    px, py = x[X], x[Y]
-    dz = x[Z_J] - x[Z_I]
-    rho2 = px * px + py * py + dz * dz + _EPS2
-    rho = math.sqrt(rho2)
-    if kind == KIND_RSSI:
-        h = pn - 10.0 * gamma * math.log10(rho)
-        k = (-10.0 * gamma / _LN10) / rho2
-    else:
-        h = rho
-        k = 1.0 / rho
+    px, py, dz, h, k = _range_h(x, kind, pn, gamma)
     g0, g1, g2, g3 = k * px, k * py, k * dz, -k * dz
     c = (X, Y, Z_J, Z_I)
     g = (g0, g1, g2, g3)
