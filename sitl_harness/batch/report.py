@@ -336,21 +336,11 @@ def _teams(summary: list[dict[str, Any]]) -> list[int]:
 
 
 def _flight_time_bars(out: Path, summary: list[dict[str, Any]]) -> Path | None:
-    import matplotlib.pyplot as plt
-
     variants = _main_variants(summary)
     if not variants:
         return None
-    teams = _teams(summary)
-    fig, axes = plt.subplots(1, len(teams), figsize=(6 * len(teams), 4), squeeze=False)
-    for ax, team in zip(axes[0], teams, strict=True):
-        _bars(ax, summary, variants, team)
-    fig.suptitle("Mean flight time until collision (95 % interval), per configuration")
-    fig.tight_layout()
-    path = out / "flight_time_bars.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    title = "Mean flight time until collision (95 % interval), per configuration"
+    return _bars_per_team(summary, variants, title, out / "flight_time_bars.png")
 
 
 def _bound_ratios(out: Path, summary: list[dict[str, Any]]) -> Path | None:
@@ -373,16 +363,12 @@ def _bound_ratios(out: Path, summary: list[dict[str, Any]]) -> Path | None:
         ]
         ax.bar(xs, [by_cell[c] for c in cells if c in by_cell], width, label=v)
     ax.axhline(1.0, color="k", lw=0.8)
-    ax.axhline(1.5, color="k", lw=0.8, ls="--", label="1.5x (the issue's target)")
+    ax.axhline(1.5, color="k", lw=0.8, ls="--", label="1.5x")
     ax.set_xticks(range(len(cells)), [f"config {c}, {m} MAVs" for c, m in cells], fontsize=8)
     ax.set_ylabel("localization RMSE / PCRB")
     ax.set_title("Localization error over the posterior Cramer-Rao bound, after convergence")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = out / "pcrb.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "pcrb.png")
 
 
 def _density(out: Path, summary: list[dict[str, Any]]) -> Path:
@@ -404,16 +390,10 @@ def _density(out: Path, summary: list[dict[str, Any]]) -> Path:
         ax.grid(alpha=0.3)
     ax_ft.legend(fontsize=7)
     fig.suptitle("Flight time and coverage against airspace density")
-    fig.tight_layout()
-    path = out / "density.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "density.png")
 
 
 def _noise_case_studies(out: Path, summary: list[dict[str, Any]]) -> Path | None:
-    import matplotlib.pyplot as plt
-
     main = _main_variants(summary)
     studies = [v for v in dict.fromkeys(s["variant"] for s in summary) if v not in main]
     if not studies:
@@ -424,16 +404,8 @@ def _noise_case_studies(out: Path, summary: list[dict[str, Any]]) -> Path | None
     variants = reference + studies
     study_configs = {s["config"] for s in summary if s["variant"] in studies}
     sub = [s for s in summary if s["config"] in study_configs]
-    teams = _teams(sub)
-    fig, axes = plt.subplots(1, len(teams), figsize=(6 * len(teams), 4), squeeze=False)
-    for ax, team in zip(axes[0], teams, strict=True):
-        _bars(ax, sub, variants, team)
-    fig.suptitle("Case studies: mean flight time per configuration")
-    fig.tight_layout()
-    path = out / "noise_case_studies.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    title = "Case studies: mean flight time per configuration"
+    return _bars_per_team(sub, variants, title, out / "noise_case_studies.png")
 
 
 def _trajectories(
@@ -476,11 +448,7 @@ def _trajectories(
             fontsize=9,
         )
         ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    path = out / "trajectories.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "trajectories.png")
 
 
 @dataclass(frozen=True)
@@ -587,8 +555,26 @@ def _team_size(out: Path, rows: list[dict[str, Any]]) -> Path | None:
     fig.suptitle(
         "Against team size (95 % intervals: exact Poisson for the rate, normal for the mean)"
     )
+    return _save(fig, out / "team_size.png")
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Lay the figure out, write it as a PNG at `path`, free it; the path."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
-    path = out / "team_size.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _bars_per_team(summary: list[dict], variants: list[str], title: str, path: Path) -> Path:
+    """One panel of flight-time bars per team size (`_bars`), side by side, saved at `path`."""
+    import matplotlib.pyplot as plt
+
+    teams = _teams(summary)
+    fig, axes = plt.subplots(1, len(teams), figsize=(6 * len(teams), 4), squeeze=False)
+    for ax, team in zip(axes[0], teams, strict=True):
+        _bars(ax, summary, variants, team)
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -13,6 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
+from companion.core.compiled import layout as L
 from companion.core.compiled.ekf_kernels import (
     KIND_RSSI,
     KIND_UWB,
@@ -55,7 +56,8 @@ def _towards_centre(centre, pn, pe):
 
 @njit(**_JIT)
 def _start(x0, P0, z, turn, dist, dn, de, yaw, one_metre, pos_var, var_own):
-    """`brain._initial_rows` + `ekf.initial_state` for one filter, into x0 (10,), P0 (10, 10)."""
+    """`reference._initial_rows` + `ekf.initial_state` for one filter, into x0 (N_STATE,) and
+    P0 (N_STATE, N_STATE)."""
     a = z[4] - z[5]
     c, s = math.cos(a), math.sin(a)
     x0[VX_I] = z[0]
@@ -77,8 +79,8 @@ def _start(x0, P0, z, turn, dist, dn, de, yaw, one_metre, pos_var, var_own):
         b = math.atan2(fy, fx) + turn
         x0[X] = dist * math.cos(b)
         x0[Y] = dist * math.sin(b)
-    for i in range(10):
-        for j in range(10):
+    for i in range(L.N_STATE):
+        for j in range(L.N_STATE):
             P0[i, j] = 0.0
     P0[X, X] = pos_var
     P0[Y, Y] = pos_var
@@ -91,6 +93,73 @@ def _start(x0, P0, z, turn, dist, dn, de, yaw, one_metre, pos_var, var_own):
 
 
 @njit(**_JIT)
+def _first_distance(init_d, has_rng, r_rng, has_rssi, r_rssi, pn, gamma, diag):
+    """A new filter's first range guess: `init_d`, else the UWB range, else the RSSI inverted
+    through the log-distance model, else 1 m; clipped to [0.1 m, the arena's diagonal]."""
+    if not math.isnan(init_d):
+        return init_d
+    if has_rng:
+        dist = r_rng
+    elif has_rssi:
+        dist = 10.0 ** ((pn - r_rssi) / (10.0 * gamma))
+    else:
+        dist = 1.0
+    if math.isnan(dist):
+        dist = 1.0
+    return min(max(dist, 0.1), max(diag, 0.1))
+
+
+@njit(**_JIT)
+def _copy(x_from, P_from, x_to, P_to):
+    """One filter's state and covariance copied element by element."""
+    for a in range(L.N_STATE):
+        x_to[a] = x_from[a]
+        for b in range(L.N_STATE):
+            P_to[a, b] = P_from[a, b]
+
+
+@njit(**_JIT)
+def _pick(K, score, was_reset):
+    """The best hypothesis of a slot and whether any was reset; a reset one's score becomes
+    the slot's worst first (it must earn its place). numpy's min and argmax: NaN wins, the
+    first maximum is taken."""
+    any_reset = False
+    for k in range(K):
+        any_reset |= was_reset[k]
+    if any_reset:
+        low = score[0]
+        for k in range(1, K):
+            if math.isnan(low):
+                break
+            if math.isnan(score[k]) or score[k] < low:
+                low = score[k]
+        for k in range(K):
+            if was_reset[k]:
+                score[k] = low
+    best = 0
+    for k in range(1, K):
+        if math.isnan(score[best]):
+            break
+        if score[k] > score[best] or math.isnan(score[k]):
+            best = k
+    return best, any_reset
+
+
+@njit(**_JIT)
+def _choose(K, row, x, P, hx, hP, hll, score, was_reset, gated_k):
+    """After a reception: the slot's estimate is its best hypothesis (`_pick`, scores kept);
+    (rows gated, reset) of the estimate's filter."""
+    if K == 1:
+        return gated_k[0], was_reset[0]
+    best, any_reset = _pick(K, score, was_reset)
+    for k in range(K):
+        hll[row, k] = score[k]
+    x[row] = hx[row, best]
+    P[row] = hP[row, best]
+    return gated_k[best], any_reset
+
+
+@njit(**_JIT)
 def _ingest_row(
     pars, own_var, q, centre, K, one_metre, turns, turning,
     x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
@@ -98,19 +167,14 @@ def _ingest_row(
     seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
     z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
 ):  # fmt: skip
-    """One reception of one slot (`brain.ingest`'s work for one row), state updated in place.
+    """One reception of one slot (`reference.ingest`'s work for one row), state updated in place.
 
     Returns (status, rows gated, reset): status 0 = ignored (duplicate / older), 1 = accepted,
     2 = accepted by a free slot (a new neighbour). `pars`: see `ingest`; the rest is scratch."""
-    timeout, init_d, pos_var, diag, gate, memory = (
-        pars[0],
-        pars[1],
-        pars[2],
-        pars[3],
-        pars[4],
-        pars[5],
-    )
-    pn, gamma, rssi_var, uwb_var = pars[6], pars[7], pars[8], pars[9]
+    timeout, init_d, pos_var = pars[L.IN_TIMEOUT], pars[L.IN_INIT_DISTANCE], pars[L.IN_POSITION_VAR]
+    diag, gate, memory = pars[L.IN_DIAGONAL], pars[L.IN_GATE], pars[L.IN_MEMORY]
+    pn, gamma = pars[L.IN_RSSI_PN], pars[L.IN_RSSI_GAMMA]
+    rssi_var, uwb_var = pars[L.IN_RSSI_VAR], pars[L.IN_UWB_VAR]
     d = (seq - last_seq[row]) % SEQ_MODULUS
     if d < 0:
         d += SEQ_MODULUS
@@ -127,27 +191,13 @@ def _ingest_row(
     dn, de = direction_ne[drone, 0], direction_ne[drone, 1]
     if not one_metre and (math.isnan(dn) or math.isnan(de)):
         dn, de = _towards_centre(centre, o_n, o_e)
-    if math.isnan(init_d):
-        if has_rng:
-            dist = r_rng
-        elif has_rssi:
-            dist = 10.0 ** ((pn - r_rssi) / (10.0 * gamma))
-        else:
-            dist = 1.0
-        if math.isnan(dist):
-            dist = 1.0
-        dist = min(max(dist, 0.1), max(diag, 0.1))
-    else:
-        dist = init_d
+    dist = _first_distance(init_d, has_rng, r_rng, has_rssi, r_rssi, pn, gamma, diag)
     for k in range(K):
         if K == 1:
             xs, Ps = x[row], P[row]
         else:
             xs, Ps = hx[row, k], hP[row, k]
-        for a in range(10):
-            xp[a] = xs[a]
-            for b in range(10):
-                Pc[a, b] = Ps[a, b]
+        _copy(xs, Ps, xp, Pc)
         if not was_active:
             _start(xp, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
         elif turning:
@@ -160,7 +210,7 @@ def _ingest_row(
                 ll += range_loglik_one(xp, Pc, KIND_RSSI, pn, gamma, rssi_var, r_rssi)
             if has_rng:
                 ll += range_loglik_one(xp, Pc, KIND_UWB, 0.0, 0.0, uwb_var, r_rng)
-        for a in range(10):
+        for a in range(L.N_STATE):
             xc[a] = xp[a]
         g = own_rows(xc, xp, Pc, u, z, own_var, math.inf)
         if has_rssi:
@@ -170,10 +220,7 @@ def _ingest_row(
         bad = not healthy_one(xc, Pc, 1e4, 1e-6)
         if bad:
             _start(xc, Pc, z, turns[k], dist, dn, de, o_yaw, one_metre, pos_var, own_var)
-        for a in range(10):
-            xs[a] = xc[a]
-            for b in range(10):
-                Ps[a, b] = Pc[a, b]
+        _copy(xc, Pc, xs, Ps)
         gated_k[k] = g
         was_reset[k] = bad
         if K > 1:
@@ -181,34 +228,7 @@ def _ingest_row(
                 score[k] = hll[row, k] * math.exp(-dt / memory) + ll
             else:
                 score[k] = 0.0 + ll
-    if K == 1:
-        n_gated = gated_k[0]
-        any_reset = was_reset[0]
-    else:
-        any_reset = False
-        for k in range(K):
-            any_reset |= was_reset[k]
-        if any_reset:
-            low = score[0]
-            for k in range(1, K):  # numpy's min: NaN wins
-                if math.isnan(low):
-                    break
-                if math.isnan(score[k]) or score[k] < low:
-                    low = score[k]
-            for k in range(K):
-                if was_reset[k]:
-                    score[k] = low
-        best = 0
-        for k in range(1, K):  # numpy's argmax: the first maximum, NaN wins
-            if math.isnan(score[best]):
-                break
-            if score[k] > score[best] or math.isnan(score[k]):
-                best = k
-        for k in range(K):
-            hll[row, k] = score[k]
-        x[row] = hx[row, best]
-        P[row] = hP[row, best]
-        n_gated = gated_k[best]
+    n_gated, any_reset = _choose(K, row, x, P, hx, hP, hll, score, was_reset, gated_k)
     active[row] = True
     last_rx[row] = r_t
     s_ = seq % SEQ_MODULUS
@@ -220,13 +240,13 @@ def _ingest_row(
 def _scratch(K):
     """The work arrays of `_ingest_row` (one set per kernel call)."""
     return (
-        np.empty(8),
-        np.empty(10),
-        np.empty(10),
-        np.empty(10),
-        np.empty((10, 10)),
-        np.empty((10, 10)),
-        np.empty((10, 10)),
+        np.empty(L.N_OWN_MEAS),
+        np.empty(L.N_STATE),
+        np.empty(L.N_STATE),
+        np.empty(L.N_STATE),
+        np.empty((L.N_STATE, L.N_STATE)),
+        np.empty((L.N_STATE, L.N_STATE)),
+        np.empty((L.N_STATE, L.N_STATE)),
         np.empty(K),
         np.empty(K, dtype=np.bool_),
         np.empty(K, dtype=np.int64),
@@ -241,9 +261,8 @@ def ingest(
     received, seq, r_vx, r_vy, r_yaw, r_h, r_t, r_rssi, r_rng,
     accepted, ignored, created, n_gated, reset,
 ):  # fmt: skip
-    """`brain.ingest` for every drone and slot (see there); `pars` holds the scalars:
-    [timeout, init distance (NaN: measured), position var, diagonal, gate (inf: none),
-    hypothesis memory, RSSI Pn, gamma, var, UWB var]. With `turning` the filters predict with
+    """`reference.ingest` for every drone and slot (see there); `pars` holds the scalars named
+    `layout.IN_*`. With `turning` the filters predict with
     the own yaw rate `o_rate` (`models.TurningProcessModel`); else `o_rate` is not read."""
     n_slots = active.shape[0] // o_vx.shape[0]
     z, xp, xc, u, Pc, F, A, score, was_reset, gated_k = _scratch(K)
@@ -323,6 +342,12 @@ def _n_inside(vx, vy, base, n_slots, use, apex, ca, sa, ch):
 
 
 @njit(**_JIT)
+def _turned(speed, c, s, ux, uy):
+    """The unit direction (ux, uy) turned by the angle of cos c, sin s, at `speed`."""
+    return speed * (c * ux - s * uy), speed * (s * ux + c * uy)
+
+
+@njit(**_JIT)
 def _combined(
     m1, inc, cx, cy, pdn, pde, pn, pe, c, s, cn, sn, base, n_slots, use, apex, ca, sa, ch,
     centre, verts, inward, near, v_nom, d_safe, max_esc, sched, turn_c, turn_s,
@@ -351,8 +376,7 @@ def _combined(
         if speed < 0.0:  # a level not above the desired speed, or above the cap
             continue
         for k in range(m):
-            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            tx, ty = _turned(speed, turn_c[k], turn_s[k], ux, uy)
             if _walls_ok(tx, ty, c, s, near, inward) and not _in_union(
                 tx, ty, base, n_slots, use, apex, ca, sa, ch
             ):
@@ -366,13 +390,74 @@ def _combined(
         if speed < 0.0:  # a level not above the desired speed, or above the cap
             continue
         for k in range(m):
-            tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-            ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
+            tx, ty = _turned(speed, turn_c[k], turn_s[k], ux, uy)
             if _walls_ok(tx, ty, c, s, near, inward):
                 n_in = _n_inside(tx, ty, base, n_slots, use, apex, ca, sa, ch)
                 if best < 0 or n_in < best:
                     best, vx, vy = n_in, tx, ty
     return vx, vy, 3, rej
+
+
+@njit(**_JIT)
+def _cone(
+    s, t_s, timeout, radius, eps, kappa, avoid, x, active, last_rx, margin, apex, ca, sa, ch,
+    use, rel_pos, rng_out, axis, alpha,
+):  # fmt: skip
+    """Slot `s`'s estimate extrapolated to `t_s` and its cone (eq. 8-12, widened by its
+    margin), written into the per-slot arrays."""
+    age = min(max(t_s - last_rx[s], 0.0), timeout) if active[s] else 0.0
+    rvx, rvy = x[s, VX_JRI], x[s, VY_JRI]
+    px = x[s, X] + (rvx - x[s, VX_I]) * age
+    py = x[s, Y] + (rvy - x[s, VY_I]) * age
+    dz = x[s, Z_J] - x[s, Z_I]
+    rho = math.sqrt(px**2 + py**2 + dz**2)
+    rel_pos[s, 0], rel_pos[s, 1] = px, py
+    rng_out[s] = rho
+    r = max(rho, 1e-6)
+    a = 2.0 * math.atan(max(2.0 * radius + margin[s] + r + eps, 0.0) / (kappa * r))
+    alpha[s] = a
+    ax = math.atan2(py, px)
+    axis[s] = ax
+    apex[s, 0], apex[s, 1] = rvx, rvy
+    ca[s], sa[s], ch[s] = math.cos(ax), math.sin(ax), math.cos(0.5 * a)
+    use[s] = active[s] and avoid
+
+
+@njit(**_JIT)
+def _nearest_wall(pn, pe, vn, ve, verts, inward):
+    """The wall rule's input (task.wall_state): the distance to the nearest edge and the
+    velocity along its inward normal (negative: approaching it)."""
+    best_e = 0
+    dmin = (pn - verts[0, 0]) * inward[0, 0] + (pe - verts[0, 1]) * inward[0, 1]
+    for e in range(1, verts.shape[0]):
+        de = (pn - verts[e, 0]) * inward[e, 0] + (pe - verts[e, 1]) * inward[e, 1]
+        if de < dmin:
+            dmin, best_e = de, e
+    return dmin, vn * inward[best_e, 0] + ve * inward[best_e, 1]
+
+
+@njit(**_JIT)
+def _escape(cx, cy, v_nom, max_esc, sched, turn_c, turn_s, base, n_slots, use, apex, ca, sa, ch):
+    """The paper's escape search (M2) from the command (cx, cy): the first candidate outside
+    every cone, speed level by level; (command, rule, rejected); stop (FALLBACK) if none."""
+    nrm = math.hypot(cx, cy)
+    if nrm > 1e-12:
+        ux, uy = cx / max(nrm, 1e-12), cy / max(nrm, 1e-12)
+    else:
+        ux, uy = 1.0, 0.0
+    s0 = min(v_nom, max_esc)
+    rej = 0
+    for lv in range(sched.shape[0] + 1):
+        speed = _speed_level(lv, sched, s0, max_esc)
+        if speed < 0.0:  # a level not above the desired speed, or above the cap
+            continue
+        for k in range(turn_c.shape[0]):
+            tx, ty = _turned(speed, turn_c[k], turn_s[k], ux, uy)
+            if _in_union(tx, ty, base, n_slots, use, apex, ca, sa, ch):
+                rej += 1
+            else:
+                return tx, ty, 2, rej
+    return 0.0, 0.0, 3, rej
 
 
 @njit(**_JIT)
@@ -382,12 +467,13 @@ def decide(
     o_vx, o_vy, o_yaw, o_n, o_e,
     cmd, rule, new_dir, n_rej, wall_d, in_cones, rel_pos, rng_out, axis, alpha,
 ):  # fmt: skip
-    """`brain.decide_step` with the "paper" or (`combined`) the "combined" policy for every
-    drone; `pars`: [timeout, radius, eps, kappa, avoidance, v_nominal, d_safe, max command
-    speed, max escape speed]; `margin` (per slot, m) widens each cone as if the two radii
-    were that much larger (eq. 12: 2r + margin; zeros: the paper's cones)."""
-    timeout, radius, eps, kappa = pars[0], pars[1], pars[2], pars[3]
-    avoid, v_nom, d_safe, limit, max_esc = pars[4] > 0, pars[5], pars[6], pars[7], pars[8]
+    """`reference.decide_step` with the "paper" or (`combined`) the "combined" policy for every
+    drone; `pars` holds the scalars named `layout.DE_*`; `margin` (per slot, m) widens each
+    cone as if the two radii were that much larger (eq. 12: 2r + margin; zeros: the paper's
+    cones)."""
+    timeout, radius, eps = pars[L.DE_TIMEOUT], pars[L.DE_RADIUS], pars[L.DE_EPSILON]
+    kappa, avoid, v_nom = pars[L.DE_KAPPA], pars[L.DE_AVOIDANCE] > 0, pars[L.DE_V_NOMINAL]
+    d_safe, limit, max_esc = pars[L.DE_D_SAFE], pars[L.DE_MAX_COMMAND], pars[L.DE_MAX_ESCAPE]
     n_drones = o_vx.shape[0]
     n_slots = active.shape[0] // n_drones
     n_s = active.shape[0]
@@ -397,24 +483,9 @@ def decide(
     ch = np.empty(n_s)
     use = np.empty(n_s, dtype=np.bool_)
     near = np.empty(verts.shape[0], dtype=np.bool_)
-    m = turn_c.shape[0]
     for s in range(n_s):
-        age = min(max(t_s - last_rx[s], 0.0), timeout) if active[s] else 0.0
-        rvx, rvy = x[s, VX_JRI], x[s, VY_JRI]
-        px = x[s, X] + (rvx - x[s, VX_I]) * age
-        py = x[s, Y] + (rvy - x[s, VY_I]) * age
-        dz = x[s, Z_J] - x[s, Z_I]
-        rho = math.sqrt(px**2 + py**2 + dz**2)
-        rel_pos[s, 0], rel_pos[s, 1] = px, py
-        rng_out[s] = rho
-        r = max(rho, 1e-6)
-        a = 2.0 * math.atan(max(2.0 * radius + margin[s] + r + eps, 0.0) / (kappa * r))
-        alpha[s] = a
-        ax = math.atan2(py, px)
-        axis[s] = ax
-        apex[s, 0], apex[s, 1] = rvx, rvy
-        ca[s], sa[s], ch[s] = math.cos(ax), math.sin(ax), math.cos(0.5 * a)
-        use[s] = active[s] and avoid
+        _cone(s, t_s, timeout, radius, eps, kappa, avoid, x, active, last_rx, margin, apex, ca,
+              sa, ch, use, rel_pos, rng_out, axis, alpha)  # fmt: skip
     for dr in range(n_drones):
         base = dr * n_slots
         yaw, pn, pe = o_yaw[dr], o_n[dr], o_e[dr]
@@ -426,14 +497,7 @@ def decide(
         cn, sn = math.cos(-yaw), math.sin(-yaw)
         vbx, vby = o_vx[dr], o_vy[dr]
         vn, ve = c * vbx - s * vby, s * vbx + c * vby
-        # wall rule (task.wall_state): the nearest edge, approached?
-        best_e = 0
-        dmin = (pn - verts[0, 0]) * inward[0, 0] + (pe - verts[0, 1]) * inward[0, 1]
-        for e in range(1, verts.shape[0]):
-            de = (pn - verts[e, 0]) * inward[e, 0] + (pe - verts[e, 1]) * inward[e, 1]
-            if de < dmin:
-                dmin, best_e = de, e
-        rate = vn * inward[best_e, 0] + ve * inward[best_e, 1]
+        dmin, rate = _nearest_wall(pn, pe, vn, ve, verts, inward)
         m1 = dmin < d_safe and rate < 0
         wall_d[dr] = dmin
         inc = _in_union(vbx, vby, base, n_slots, use, apex, ca, sa, ch)
@@ -449,35 +513,11 @@ def decide(
                 turn_s,
             )  # fmt: skip
         else:
-            if inc and not m1:
-                # escape search from the previous command at the nominal speed
-                nrm = math.hypot(cx, cy)
-                if nrm > 1e-12:
-                    ux, uy = cx / max(nrm, 1e-12), cy / max(nrm, 1e-12)
-                else:
-                    ux, uy = 1.0, 0.0
-                s0 = min(v_nom, max_esc)
-                found = False
-                for lv in range(sched.shape[0] + 1):
-                    speed = _speed_level(lv, sched, s0, max_esc)
-                    if speed < 0.0:  # a level not above the desired speed, or above the cap
-                        continue
-                    for k in range(m):
-                        tx = speed * (turn_c[k] * ux - turn_s[k] * uy)
-                        ty = speed * (turn_s[k] * ux + turn_c[k] * uy)
-                        if _in_union(tx, ty, base, n_slots, use, apex, ca, sa, ch):
-                            rej += 1
-                        else:
-                            found = True
-                            cx, cy = tx, ty
-                            break
-                    if found:
-                        break
-                if found:
-                    rl = 2
-                else:
-                    rl = 3
-                    cx, cy = 0.0, 0.0
+            if inc and not m1:  # escape search from the previous command at the nominal speed
+                cx, cy, rl, rej = _escape(
+                    cx, cy, v_nom, max_esc, sched, turn_c, turn_s, base, n_slots, use, apex, ca,
+                    sa, ch,
+                )  # fmt: skip
             if m1:
                 tn, te = _towards_centre(centre, pn, pe)
                 cx = v_nom * (cn * tn - sn * te)
@@ -495,6 +535,24 @@ def decide(
 
 
 @njit(**_JIT)
+def _unpack(cf, opts):
+    """`step_one`'s packed constants as their arrays (views of `cf`, by `layout`'s names)."""
+    nt, n_sched, m = opts[L.OP_N_TURNS], opts[L.OP_N_SPEEDS], opts[L.OP_N_HEADINGS]
+    o = L.CF_TAIL
+    return (
+        cf[L.CF_INGEST : L.CF_INGEST + L.N_INGEST],
+        cf[L.CF_DECIDE : L.CF_DECIDE + L.N_DECIDE],
+        cf[L.CF_OWN_VAR : L.CF_OWN_VAR + L.N_OWN_MEAS],
+        cf[L.CF_Q : L.CF_Q + L.N_STATE],
+        cf[L.CF_CENTRE : L.CF_CENTRE + 2],
+        cf[o : o + nt],
+        cf[o + nt : o + nt + n_sched],
+        cf[o + nt + n_sched : o + nt + n_sched + m],
+        cf[o + nt + n_sched + m : o + nt + n_sched + 2 * m],
+    )
+
+
+@njit(**_JIT)
 def step_one(
     cf, edges, opts, x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
     inp, rec, margin, out_slot, out_f, out_i, out_b,
@@ -503,31 +561,18 @@ def step_one(
     order, decide; the state arrays are updated in place. Few arguments: each costs the call
     a fraction of a microsecond.
 
-    `cf` packs the constants: ingest `pars` (10, see `ingest`), decision `pars` (9, see
-    `decide`), own-state noise (8), Q (10), arena centre (2), then the hypotheses' turns, the
-    escape speeds and the cos and sin of the search's turns (sizes in `opts`); `edges` (2, E,
-    2) = the arena's vertices and inward normals. `opts` = [K, one_metre, turning, combined,
-    n turns, n speeds, n headings]. `inp` = [vx, vy, yaw, height, north, east, yaw rate, t].
-    `rec` (R, 9) = [slot, seq, vx, vy, yaw, height, rx time, RSSI, range] (NaN: not measured),
-    in the order to ingest them: one by one in time order is `Brain`'s rounds (at most one per
-    slot each, oldest first), as slots do not interact in the ingest. Out: `out_slot` (S, 8) =
-    [rel_pos x, y, range, bearing, alpha, rel_vel x, y, last rx]; `out_f` = [cmd x, y, wall
-    distance]; `out_i` = [rule, rejected, in cones, accepted, ignored, gated, reset]; `out_b`
-    (2, S) = [created, freed]."""
-    K, one_metre, turning, combined = opts[0], opts[1] != 0, opts[2] != 0, opts[3] != 0
-    nt, n_sched, m = opts[4], opts[5], opts[6]
-    pars, dpars, own_var, q, centre = cf[0:10], cf[10:19], cf[19:27], cf[27:37], cf[37:39]
-    o = 39
-    turns = cf[o : o + nt]
-    o += nt
-    sched = cf[o : o + n_sched]
-    o += n_sched
-    turn_c = cf[o : o + m]
-    turn_s = cf[o + m : o + 2 * m]
-    t_s = inp[7]
-    timeout = pars[0]
+    Every index of `cf` (the packed constants), `opts`, `inp` (own state and time), `rec`
+    (R, N_RX: the receptions in the order to ingest them: one by one in time order is `Brain`'s
+    rounds, as slots do not interact in the ingest) and the outputs `out_slot` (S, N_SLOT_OUT),
+    `out_f`, `out_i`, `out_b` (2, S) is named in `layout`; `edges` (2, E, 2) = the arena's
+    vertices and inward normals."""
+    K, one_metre = opts[L.OP_K], opts[L.OP_ONE_METRE] != 0
+    turning, combined = opts[L.OP_TURNING] != 0, opts[L.OP_COMBINED] != 0
+    pars, dpars, own_var, q, centre, turns, sched, turn_c, turn_s = _unpack(cf, opts)
+    t_s = inp[L.OWN_T]
+    timeout = pars[L.IN_TIMEOUT]
     n_s = active.shape[0]
-    created, freed = out_b[0], out_b[1]
+    created, freed = out_b[L.OB_CREATED], out_b[L.OB_FREED]
     for s in range(n_s):  # expire
         created[s] = False
         freed[s] = active[s] and (t_s - last_rx[s]) > timeout
@@ -536,13 +581,15 @@ def step_one(
     z, xp, xc, u, Pc, F, A, score, was_reset, gated_k = _scratch(K)
     n_acc = n_ign = n_gated = n_reset = 0
     for r in range(rec.shape[0]):
-        row = int(rec[r, 0])
+        row = int(rec[r, L.RX_SLOT])
         status, g, bad = _ingest_row(
             pars, own_var, q, centre, K, one_metre, turns, turning,
             x, P, active, last_rx, last_seq, direction_ne, hx, hP, hll,
-            0, row, inp[0], inp[1], inp[2], inp[3], inp[4], inp[5], inp[6],
-            np.int64(rec[r, 1]), rec[r, 2], rec[r, 3], rec[r, 4], rec[r, 5], rec[r, 6],
-            rec[r, 7], rec[r, 8], z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
+            0, row, inp[L.OWN_VX], inp[L.OWN_VY], inp[L.OWN_YAW], inp[L.OWN_HEIGHT],
+            inp[L.OWN_NORTH], inp[L.OWN_EAST], inp[L.OWN_YAW_RATE],
+            np.int64(rec[r, L.RX_SEQ]), rec[r, L.RX_VX], rec[r, L.RX_VY], rec[r, L.RX_YAW],
+            rec[r, L.RX_HEIGHT], rec[r, L.RX_TIME], rec[r, L.RX_RSSI], rec[r, L.RX_RANGE],
+            z, xp, xc, u, Pc, F, A, score, was_reset, gated_k,
         )  # fmt: skip
         if status == 0:
             n_ign += 1
@@ -563,14 +610,19 @@ def step_one(
     decide(
         dpars, edges[0], edges[1], centre, sched, turn_c, turn_s, t_s, combined,
         x, active, last_rx, direction_ne, margin,
-        inp[0:1], inp[1:2], inp[2:3], inp[4:5], inp[5:6],
-        cmd, rule, direction_ne, n_rej, out_f[2:3], in_c, rel_pos, rng, axis, alpha,
+        inp[L.OWN_VX : L.OWN_VX + 1], inp[L.OWN_VY : L.OWN_VY + 1],
+        inp[L.OWN_YAW : L.OWN_YAW + 1], inp[L.OWN_NORTH : L.OWN_NORTH + 1],
+        inp[L.OWN_EAST : L.OWN_EAST + 1],
+        cmd, rule, direction_ne, n_rej, out_f[L.OF_WALL_DISTANCE : L.OF_WALL_DISTANCE + 1], in_c,
+        rel_pos, rng, axis, alpha,
     )  # fmt: skip
     for s in range(n_s):
-        out_slot[s, 0], out_slot[s, 1] = rel_pos[s, 0], rel_pos[s, 1]
-        out_slot[s, 2], out_slot[s, 3], out_slot[s, 4] = rng[s], axis[s], alpha[s]
-        out_slot[s, 5], out_slot[s, 6] = x[s, VX_JRI], x[s, VY_JRI]
-        out_slot[s, 7] = last_rx[s]
-    out_f[0], out_f[1] = cmd[0, 0], cmd[0, 1]
-    out_i[0], out_i[1], out_i[2] = rule[0], n_rej[0], 1 if in_c[0] else 0
-    out_i[3], out_i[4], out_i[5], out_i[6] = n_acc, n_ign, n_gated, n_reset
+        row = out_slot[s]
+        row[L.SL_REL_X], row[L.SL_REL_Y], row[L.SL_RANGE] = rel_pos[s, 0], rel_pos[s, 1], rng[s]
+        row[L.SL_BEARING], row[L.SL_ALPHA], row[L.SL_LAST_RX] = axis[s], alpha[s], last_rx[s]
+        row[L.SL_VEL_X], row[L.SL_VEL_Y] = x[s, VX_JRI], x[s, VY_JRI]
+    out_f[L.OF_CMD_X], out_f[L.OF_CMD_Y] = cmd[0, 0], cmd[0, 1]
+    out_i[L.OI_RULE], out_i[L.OI_REJECTED] = rule[0], n_rej[0]
+    out_i[L.OI_IN_CONES] = 1 if in_c[0] else 0
+    out_i[L.OI_ACCEPTED], out_i[L.OI_IGNORED] = n_acc, n_ign
+    out_i[L.OI_GATED], out_i[L.OI_RESET] = n_gated, n_reset
