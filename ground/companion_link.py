@@ -98,11 +98,6 @@ def decode_estimate_value(msg: Any) -> EstimateValue | None:
     return decode_estimate(msg.name, msg.value, msg.time_boot_ms)
 
 
-def is_companion_heartbeat(msg: Any) -> bool:
-    """A HEARTBEAT from a companion (component 191, onboard controller)."""
-    return msg.get_srcComponent() == COMPANION_COMPONENT and msg.type == MAV_TYPE_ONBOARD_CONTROLLER
-
-
 def companion_text(text: str) -> str:
     """A STATUSTEXT's text without the companion's prefix."""
     text = text.rstrip("\x00")

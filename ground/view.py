@@ -29,7 +29,6 @@ from ground.geo import lat_lon_to_ne
 from ground.metrics import true_rel_body_m
 
 LOST_AFTER_S = 5.0  #: a system silent this long is shown as lost (and said once)
-ESTIMATE_FIELDS = ("range_m", "bearing_rad", "range_sd_m", "bearing_sd_rad")
 
 
 @dataclass

@@ -30,7 +30,7 @@ import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
 from types import TracebackType
-from typing import Literal, TypedDict
+from typing import TypedDict
 
 import numpy as np
 
@@ -45,9 +45,6 @@ from companion.core.frames import ne_to_body
 from companion.core.types import OwnState
 
 log = logging.getLogger(__name__)
-
-Backend = Literal["pymavlink", "mavsdk"]
-
 
 @dataclass(frozen=True, slots=True)
 class AutopilotState:
