@@ -33,7 +33,7 @@ test: setup
 	$(PY) scripts/results_pages.py --check  # the results pages match their stored outputs
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict  # a broken link fails (not --quiet: it hides the warnings strict counts)
 	$(VENV)/bin/swarmlink fly --warm-up  # compile the numba kernels once, not in each daemon test
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile  # two workers: most tests wait on real processes
 
 demo: setup
 	$(VENV)/bin/swarmlink sim --out out/sim --foxglove

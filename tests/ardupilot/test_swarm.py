@@ -20,6 +20,7 @@ from sitl_harness.fullstack.run import run_sim
 from sitl_harness.fullstack.scenario import Scenario
 from tests.ardupilot.sitl import GUIDED, ROOT, find_binary
 
+pytestmark = pytest.mark.timeout(300)  # the module's flight is set up in the first test
 STANDBY, ACTIVE = 3, 4
 #: what both the sim's metrics.json and the ground report carry (ground.metrics.run_metrics)
 SHARED_KEYS = ("flight_time_s", "collided", "collisions", "coverage", "left_arena", "density",

@@ -98,7 +98,9 @@ def _watch_foxglove(stream: io.StringIO, seen: dict) -> None:
         if url and "airborne (" in text:
             try:
                 topics = ["/scene", "/drone/1/estimate/2"]
-                seen.update(asyncio.run(_subscribe_and_receive(url[1], topics, 30.0)))
+                # the flight lasts 60 s: a loaded machine (the suite runs two workers) may take
+                # most of it before companion 1 has an estimate of 2 for the view to advertise
+                seen.update(asyncio.run(_subscribe_and_receive(url[1], topics, 50.0)))
             except Exception as exc:  # reported by the test that asserts on it
                 seen["error"] = repr(exc)
             return
