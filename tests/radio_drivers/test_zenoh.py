@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import math
 
 import pytest
@@ -11,6 +10,7 @@ import zenoh
 from radio_drivers import open_radio
 from radio_drivers.errors import RadioLinkError, RadioSpecError
 from radio_drivers.zenoh import RxMeta, ZenohDriver, alive_key, rx_key, session_config, tx_key
+from tests.conftest import until
 
 
 @pytest.fixture
@@ -80,10 +80,7 @@ async def test_publishes_on_tx_yields_rx_and_tracks_liveliness(router):
     async with open_radio(f"zenoh:t/1?connect={endpoint}") as radio:
         assert radio.capabilities.measures_rssi
         await radio.send(b"\x01payload")
-        for _ in range(500):
-            if transmitted and alive:
-                break
-            await asyncio.sleep(0.01)
+        await until(lambda: transmitted and alive, 15.0, "the transmission and the token")
         assert transmitted == [("swarmlink/t/air/tx/1", b"\x01payload")]
         assert alive[0][0] == "swarmlink/t/alive/1"
 
@@ -106,11 +103,11 @@ async def test_publishes_on_tx_yields_rx_and_tracks_liveliness(router):
         token.undeclare()
         await radio.wait_peers(lambda p: "9" not in p, 10.0)
         assert "1" not in radio.peers  # not its own token
-    for _ in range(500):
-        if any("DELETE" in kind for _, kind in alive):
-            break
-        await asyncio.sleep(0.01)
-    assert any("DELETE" in kind for key, kind in alive if key.endswith("/1"))
+    # the closed radio's token goes (seconds on a loaded machine: the suite runs two workers)
+    await until(
+        lambda: any("DELETE" in kind for key, kind in alive if key.endswith("/1")), 15.0,
+        "the closed radio's liveliness token to be deleted",
+    )  # fmt: skip
     sub.undeclare()
     live.undeclare()
     assert math.isfinite(frame.rx_time_s)
