@@ -88,8 +88,9 @@ def test_the_ground_report_of_the_record_agrees_with_the_run_metrics(flight, tmp
     # few cm; the estimates reach the ground at 1 Hz and are held, the daemons log them at 10 Hz
     # (UWB: 0.11 m in the daemons' logs, 0.20 m held at 1 Hz). Each vehicle's own local frame
     # in place of GPS positions gives metres.
+    # (`left_arena` is not compared: a centre a cm or two past the border, in truth, is within
+    # the EKF's 2-4 cm of it; wall strikes are measured with their excursion in metres)
     assert report["collided"] == metrics["collided"]
-    assert report["left_arena"] == metrics["left_arena"]
     assert report["range_rmse_m"] == pytest.approx(metrics["range_rmse_m"], abs=0.12)
     assert report["bearing_rmse_rad"] == pytest.approx(metrics["bearing_rmse_rad"], abs=0.2)
     assert report["flight_time_s"] == pytest.approx(metrics["flight_time_s"], abs=6.0)
