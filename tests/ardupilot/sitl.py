@@ -49,11 +49,6 @@ def find_binary() -> tuple[Path | None, Path | None, str]:
     return binary, (defaults if defaults.is_file() else None), ""
 
 
-def version(binary: Path) -> str:
-    """What the tier runs on, for the test report (the README's SITL section names it)."""
-    return f"{binary} ({binary.stat().st_size} bytes)"
-
-
 @dataclass
 class Ports:
     serial0: int
