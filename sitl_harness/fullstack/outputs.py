@@ -65,31 +65,7 @@ def write_outputs(
     t_out = time.monotonic()
     nodes = [slot.name for slot in slots]
     files: dict[str, Path] = {}
-    facts: dict[str, Any] = {
-        "ended_by": ended_by,
-        "error": error,
-        "drones": sc.drones,
-        "nodes": nodes,
-        "autopilot": sc.autopilot,
-        "radio": sc.radio,
-        "avoidance": sc.avoidance,
-        "mavlink_signing": sc.signs_mavlink,
-        "arena_m": sc.arena_m,
-        "diameter_m": sc.diameter_m,
-        "seed": sc.seed,
-        "homes_ne_m": [list(s.home_ne_m) for s in slots],
-        "processes": [
-            {
-                "name": e.name,
-                "pid": e.pid,
-                "returncode": e.returncode,
-                "forced": e.forced,
-                "cpu_s": e.cpu_s,
-                "run_s": e.run_s,
-            }
-            for e in exits
-        ],
-    }
+    facts = _run_facts(sc, slots, ended_by, error, exits)
     metrics: dict[str, Any] = {}
     try:
         data = load_run_arrays(out_dir, nodes, t0, t_end)
@@ -97,24 +73,11 @@ def write_outputs(
         data = None
         facts["error"] = facts["error"] or str(exc)
     if data is not None:
-        arena = SquareArena(sc.arena_m)
-        metrics = run_metrics(
-            data.t_s, data.pos_ne_m, data.yaw_rad, sc.diameter_m, arena,
-            data.est_rel_body_m, data.est_valid, data.rules, with_series=True,
-        )  # fmt: skip
-        # count commands actually sent (the grid resamples them), with the shared function
-        metrics["rule_counts"] = rule_counts(data.command_rules)
-        for ev in metrics["collisions"]:
-            ev["nodes"] = [nodes[k] for k in ev["pair"]]
-        steps = np.linalg.norm(np.diff(data.pos_ne_m, axis=0), axis=-1)
-        flown = steps.sum(axis=0).tolist()
-        facts["distance_flown_m"] = dict(zip(nodes, flown, strict=True))
-        facts["t0_monotonic_s"] = data.t0_monotonic_s
-        facts["recorded_s"] = float(data.t_s[-1])
+        metrics = _flight_metrics(sc, data, nodes, facts)
         pairs = metrics["pairs"]
         try:  # the numbers are written even when the picture cannot be drawn
             files["report"] = plot_report(
-                out_dir / "report.png", data.t_s, data.pos_ne_m, nodes, arena,
+                out_dir / "report.png", data.t_s, data.pos_ne_m, nodes, SquareArena(sc.arena_m),
                 sc.diameter_m, pairs, data.rules, metrics["collisions"],
                 title=f"swarmlink sim: {sc.drones} {sc.autopilot} drones, "
                 f"{sc.arena_m:g} m arena, {sc.radio}, seed {sc.seed}"
@@ -135,6 +98,62 @@ def write_outputs(
     path.write_text(json.dumps(json_safe(out), indent=2, allow_nan=False) + "\n", encoding="utf-8")
     files["metrics"] = path
     return out, files
+
+
+def _run_facts(
+    sc: Scenario,
+    slots: Sequence[DroneSlot],
+    ended_by: str,
+    error: str | None,
+    exits: Sequence[ChildExit],
+) -> dict[str, Any]:
+    """What a run was and how it ended, known even when nothing was recorded."""
+    return {
+        "ended_by": ended_by,
+        "error": error,
+        "drones": sc.drones,
+        "nodes": [slot.name for slot in slots],
+        "autopilot": sc.autopilot,
+        "radio": sc.radio,
+        "avoidance": sc.avoidance,
+        "mavlink_signing": sc.signs_mavlink,
+        "arena_m": sc.arena_m,
+        "diameter_m": sc.diameter_m,
+        "seed": sc.seed,
+        "homes_ne_m": [list(s.home_ne_m) for s in slots],
+        "processes": [
+            {
+                "name": e.name,
+                "pid": e.pid,
+                "returncode": e.returncode,
+                "forced": e.forced,
+                "cpu_s": e.cpu_s,
+                "run_s": e.run_s,
+            }
+            for e in exits
+        ],
+    }
+
+
+def _flight_metrics(
+    sc: Scenario, data: RunArrays, nodes: list[str], facts: dict[str, Any]
+) -> dict[str, Any]:
+    """`run_metrics` of the recorded flight (pair series kept for the picture); adds to `facts`
+    the distance each drone flew and the grid's time base."""
+    metrics = run_metrics(
+        data.t_s, data.pos_ne_m, data.yaw_rad, sc.diameter_m, SquareArena(sc.arena_m),
+        data.est_rel_body_m, data.est_valid, data.rules, with_series=True,
+    )  # fmt: skip
+    # count commands actually sent (the grid resamples them), with the shared function
+    metrics["rule_counts"] = rule_counts(data.command_rules)
+    for ev in metrics["collisions"]:
+        ev["nodes"] = [nodes[k] for k in ev["pair"]]
+    steps = np.linalg.norm(np.diff(data.pos_ne_m, axis=0), axis=-1)
+    flown = steps.sum(axis=0).tolist()
+    facts["distance_flown_m"] = dict(zip(nodes, flown, strict=True))
+    facts["t0_monotonic_s"] = data.t0_monotonic_s
+    facts["recorded_s"] = float(data.t_s[-1])
+    return metrics
 
 
 @dataclass(frozen=True)

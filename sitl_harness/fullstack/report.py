@@ -53,7 +53,6 @@ def plot_report(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Patch, Rectangle
 
     t = np.asarray(t_s, dtype=float)
     p = np.asarray(pos_ne_m, dtype=float)
@@ -65,41 +64,71 @@ def plot_report(
     ax_bearing = fig.add_subplot(grid[1, 1], sharex=ax_range)
     ax_rules = fig.add_subplot(grid[2, 1], sharex=ax_range)
     colours = plt.get_cmap("tab10" if len(labels) <= 10 else "tab20")
+    _draw_map(ax_map, p, labels, arena, diameter_m, collisions, colours)
+    _draw_errors(ax_range, ax_bearing, t, t_rel, labels, pairs, collisions, colours)
+    _draw_rules(ax_rules, t_rel, labels, rules)
+    fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
-    # trajectories: east to the right, north up
+
+def _draw_map(
+    ax: Any,
+    p: np.ndarray,
+    labels: Sequence[str],
+    arena: SquareArena,
+    diameter_m: float,
+    collisions: Sequence[Mapping[str, Any]],
+    colours: Any,
+) -> None:
+    """Trajectories in the arena, east to the right and north up: start, end disc, collisions."""
+    from matplotlib.patches import Circle, Rectangle
+
     sw_n, sw_e = arena.south_west_ne_m
-    ax_map.add_patch(
-        Rectangle((sw_e, sw_n), arena.side_m, arena.side_m, fill=False, lw=2, color="k")
-    )
+    ax.add_patch(Rectangle((sw_e, sw_n), arena.side_m, arena.side_m, fill=False, lw=2, color="k"))
     for i, label in enumerate(labels):
         c = colours(i % colours.N)
         name = f"drone {label}" if i < MAX_LEGEND_DRONES else None
-        ax_map.plot(p[:, i, 1], p[:, i, 0], color=c, lw=1.2, label=name)
+        ax.plot(p[:, i, 1], p[:, i, 0], color=c, lw=1.2, label=name)
         if p.shape[0]:
-            ax_map.plot(p[0, i, 1], p[0, i, 0], "o", color=c, ms=7)
-            ax_map.add_patch(Circle((p[-1, i, 1], p[-1, i, 0]), diameter_m / 2, color=c, alpha=0.4))
+            ax.plot(p[0, i, 1], p[0, i, 0], "o", color=c, ms=7)
+            ax.add_patch(Circle((p[-1, i, 1], p[-1, i, 0]), diameter_m / 2, color=c, alpha=0.4))
     for k, ev in enumerate(collisions):
-        ax_map.plot(
+        ax.plot(
             ev["east_m"], ev["north_m"], "X", color="red", ms=14, mec="k",
             label="collision" if k == 0 else None,
         )  # fmt: skip
     pad = 0.1 * arena.side_m
-    ax_map.set_xlim(sw_e - pad, sw_e + arena.side_m + pad)
-    ax_map.set_ylim(sw_n - pad, sw_n + arena.side_m + pad)
-    ax_map.set_aspect("equal")
-    ax_map.set_xlabel("east [m]")
-    ax_map.set_ylabel("north [m]")
-    ax_map.set_title("trajectories (o start, disc end)")
-    handles = ax_map.get_legend_handles_labels()[0]
-    ax_map.legend(
+    ax.set_xlim(sw_e - pad, sw_e + arena.side_m + pad)
+    ax.set_ylim(sw_n - pad, sw_n + arena.side_m + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_title("trajectories (o start, disc end)")
+    handles = ax.get_legend_handles_labels()[0]
+    ax.legend(
         loc="upper center",
         bbox_to_anchor=(0.5, -0.09),
         fontsize=8,
         ncol=min(6, max(1, len(handles))),
     )
-    ax_map.grid(alpha=0.3)
+    ax.grid(alpha=0.3)
 
-    # estimate errors per ordered pair (a spread over all pairs when there are many)
+
+def _draw_errors(
+    ax_range: Any,
+    ax_bearing: Any,
+    t: np.ndarray,
+    t_rel: np.ndarray,
+    labels: Sequence[str],
+    pairs: Sequence[Mapping[str, Any]],
+    collisions: Sequence[Mapping[str, Any]],
+    colours: Any,
+) -> None:
+    """Range and bearing error per ordered pair (a spread over all pairs when there are many)."""
     if len(pairs) <= MAX_PAIR_LINES:
         for q in pairs:
             c = colours(int(q["rx"]) % colours.N)
@@ -114,15 +143,8 @@ def plot_report(
     else:
         for ax, key, scale in ((ax_range, "range_err_m", 1.0), (ax_bearing, "bearing_err_rad",
                                180.0 / math.pi)):  # fmt: skip
-            rows = [np.asarray(q.get(key, []), dtype=float) for q in pairs]
-            series = np.array([r for r in rows if r.size == t.size]) * scale
-            if series.size and np.isfinite(series).any():
-                with np.errstate(all="ignore"), warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
-                    lo, mid, hi = np.nanpercentile(series, [10, 50, 90], axis=0)
-                ax.fill_between(t_rel, lo, hi, color="#4c72b0", alpha=0.3,
-                                label=f"10-90 % of {len(series)} pairs")  # fmt: skip
-                ax.plot(t_rel, mid, color="#4c72b0", lw=1.2, label="median")
+            _draw_spread(ax, t, t_rel, [np.asarray(q.get(key, []), dtype=float) for q in pairs],
+                         scale)  # fmt: skip
     ax_range.axhline(0, color="k", lw=0.5)
     ax_range.set_ylabel("range error [m]\n(estimated - true)")
     ax_range.set_title("relative localisation error per pair (observer->neighbour)")
@@ -138,32 +160,44 @@ def plot_report(
         for ev in collisions:
             ax.axvline(ev["t_s"] - (t[0] if t.size else 0.0), color="red", lw=1)
 
-    # rule timeline
-    if rules is not None and t.size:
+
+def _draw_spread(
+    ax: Any, t: np.ndarray, t_rel: np.ndarray, rows: list[np.ndarray], scale: float
+) -> None:
+    """The median and 10-90 % band of many pairs' error series (rows not on `t` are skipped)."""
+    series = np.array([r for r in rows if r.size == t.size]) * scale
+    if series.size and np.isfinite(series).any():
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
+            lo, mid, hi = np.nanpercentile(series, [10, 50, 90], axis=0)
+        ax.fill_between(t_rel, lo, hi, color="#4c72b0", alpha=0.3,
+                        label=f"10-90 % of {len(series)} pairs")  # fmt: skip
+        ax.plot(t_rel, mid, color="#4c72b0", lw=1.2, label="median")
+
+
+def _draw_rules(ax: Any, t_rel: np.ndarray, labels: Sequence[str], rules: ArrayLike | None) -> None:
+    """The rule timeline: one bar row per drone, coloured by the rule that chose each command."""
+    from matplotlib.patches import Patch
+
+    if rules is not None and t_rel.size:
         r = np.asarray(rules, dtype=int)
-        dt = np.diff(t_rel, append=t_rel[-1] + (t_rel[-1] - t_rel[-2] if t.size > 1 else 0.1))
+        dt = np.diff(t_rel, append=t_rel[-1] + (t_rel[-1] - t_rel[-2] if t_rel.size > 1 else 0.1))
         for i in range(r.shape[1]):
             for rule in Rule:
                 on = r[:, i] == rule.value
                 if on.any():
                     spans = _spans(t_rel, dt, on)
-                    ax_rules.broken_barh(spans, (i - 0.4, 0.8), color=RULE_COLOURS[rule])
-        ax_rules.legend(
+                    ax.broken_barh(spans, (i - 0.4, 0.8), color=RULE_COLOURS[rule])
+        ax.legend(
             handles=[Patch(color=RULE_COLOURS[rule], label=rule.name) for rule in Rule],
             loc="upper right", fontsize=7, ncol=4,
         )  # fmt: skip
     many = len(labels) > 8
     names = list(labels) if many else [f"drone {label}" for label in labels]
-    ax_rules.set_yticks(range(len(labels)), names, fontsize=7 if many else None)
-    ax_rules.set_ylim(-0.6, len(labels) - 0.4)
-    ax_rules.set_xlabel("time [s]")
-    ax_rules.set_title("rule that chose each command")
-    fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    ax.set_yticks(range(len(labels)), names, fontsize=7 if many else None)
+    ax.set_ylim(-0.6, len(labels) - 0.4)
+    ax.set_xlabel("time [s]")
+    ax.set_title("rule that chose each command")
 
 
 def _spans(t: np.ndarray, dt: np.ndarray, on: np.ndarray) -> list[tuple[float, float]]:

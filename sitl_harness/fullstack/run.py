@@ -40,7 +40,7 @@ import shutil
 import socket
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -153,6 +153,23 @@ class _MessageLines:
         return False
 
 
+@dataclass
+class _Opened:
+    """What the start-up steps opened so far (later steps use the earlier ones'), and the
+    closers of what they opened, in the order it was opened."""
+
+    router: Any = None
+    endpoint: str = ""
+    truth: TruthRecorder | None = None
+    launcher: Launcher | None = None
+    fox: Any = None
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+
+#: one start-up step of a run: it starts something and records it (and its closer) in `_Opened`
+_StartStep = Callable[[Supervisor, _Opened], None]
+
+
 class SwarmRun:
     """One run: start in order, watch, stop in reverse order, write the outputs."""
 
@@ -213,58 +230,23 @@ class SwarmRun:
         )
         result = SimResult(self.out_dir, exit_code=0)
         sup = self.supervisor = Supervisor(self.out_dir / "logs")
-        router = recorder = None
-        ground_rec: GroundRecorder | None = None
-        fox: Any = None
+        opened = _Opened()
         t0: float | None = None
         t_start = time.monotonic()
         cpu_start = time.process_time()
-        exits: list[ChildExit] = []
         with sigterm_as_interrupt():
             try:
-                router, endpoint = self._open_router()
-                recorder = TruthRecorder(self.out_dir / "truth.mcap")
-                recorder.attach(router, self.sc.swarm)
-                self.files["truth"] = recorder.path
-                launcher = self._launcher(endpoint)
-                fox = self._open_foxglove()  # a port in use fails the run before anything starts
-                self._start_air(sup, endpoint)
-                self._start_autopilots(sup, launcher, recorder)
-                ground_rec = GroundRecorder(self.out_dir / "ground.mcap")
-                self.files["ground"] = ground_rec.path
-                self._start_ground(launcher, ground_rec, fox)
-                self._start_daemons(sup, launcher, endpoint)
-                t0 = self._wait_airborne(sup, recorder, launcher.takeoff_timeout_s, t_start)
-                result.ended_by = self._fly(sup, recorder, t0)
-            except KeyboardInterrupt:
-                result.ended_by, result.exit_code = "interrupted", 130
-                self.live.message("interrupted: stopping every process, keeping what was recorded")
-            except ChildCrashed as exc:
-                result.ended_by, result.exit_code, result.error = "crash", 1, str(exc)
-                self.live.message(f"a process crashed: {exc}")
-            except (ChildNotReady, HarnessError) as exc:
-                result.ended_by, result.exit_code, result.error = "error", 1, str(exc)
-                self.live.message(f"the run could not go on: {exc}")
-            except Exception as exc:  # a bug: still stop everything and keep what was recorded
-                log.exception("swarmlink sim failed")
-                result.ended_by, result.exit_code, result.error = "error", 1, repr(exc)
-                self.live.message(f"the run failed unexpectedly: {exc!r}")
+                for step in self.start_up():
+                    step(sup, opened)
+                truth, launcher = opened.truth, opened.launcher
+                assert truth is not None and launcher is not None  # the start-up made them
+                t0 = self._wait_airborne(sup, truth, launcher.takeoff_timeout_s, t_start)
+                result.ended_by = self._fly(sup, truth, t0)
+            except (KeyboardInterrupt, Exception) as exc:
+                self._record_failure(exc, result)
             finally:
                 t_end = time.monotonic()
-                try:  # the ground hangs up once the daemons stopped (their last words recorded)
-                    exits = sup.stop(after_stage=self._close_ground_after)
-                except KeyboardInterrupt:
-                    exits = sup.exits  # a second Ctrl-C: the children were killed
-                    result.ended_by, result.exit_code = "interrupted", 130
-                self._close_ground_after(DAEMON_STAGE)
-                if fox is not None:
-                    fox.close()
-                if ground_rec is not None:
-                    ground_rec.close()
-                if recorder is not None:
-                    recorder.close()
-                if router is not None:
-                    router.close()
+                exits = self._shut_down(sup, opened, result)
         t_stopped = time.monotonic()
         self.timing_s = {
             "start_to_airborne": None if t0 is None else t0 - t_start,
@@ -273,10 +255,62 @@ class SwarmRun:
             "harness_cpu_s": time.process_time() - cpu_start,  # this process: router, recorder
         }
         self.live.message(f"stopped every process in {t_stopped - t_end:.1f} s; writing outputs")
+        self._write_outputs(result, t0, t_end, exits)
+        return result
+
+    def start_up(self) -> tuple[_StartStep, ...]:
+        """What a run starts, in order; each step's closer runs in reverse at the end.
+
+        The supervised children (air node, autopilots, daemons) are stopped first, in reverse
+        stage order, the ground station once the daemons are down; then the steps' closers.
+        """
+        return (
+            self._open_router,
+            self._open_truth,
+            self._make_launcher,
+            self._open_foxglove,  # a port in use fails the run before anything starts
+            self._start_air,
+            self._start_autopilots,
+            self._start_ground,
+            self._start_daemons,
+        )
+
+    def _record_failure(self, exc: BaseException, result: SimResult) -> None:
+        """Record in `result` how the run ended on `exc` (an interrupt, a crash, an error)."""
+        if isinstance(exc, KeyboardInterrupt):
+            result.ended_by, result.exit_code = "interrupted", 130
+            self.live.message("interrupted: stopping every process, keeping what was recorded")
+        elif isinstance(exc, ChildCrashed):
+            result.ended_by, result.exit_code, result.error = "crash", 1, str(exc)
+            self.live.message(f"a process crashed: {exc}")
+        elif isinstance(exc, (ChildNotReady, HarnessError)):
+            result.ended_by, result.exit_code, result.error = "error", 1, str(exc)
+            self.live.message(f"the run could not go on: {exc}")
+        else:  # a bug: still stop everything and keep what was recorded
+            log.exception("swarmlink sim failed")
+            result.ended_by, result.exit_code, result.error = "error", 1, repr(exc)
+            self.live.message(f"the run failed unexpectedly: {exc!r}")
+
+    def _shut_down(self, sup: Supervisor, opened: _Opened, result: SimResult) -> list[ChildExit]:
+        """Stop the children (the ground hangs up after the daemons), then close in reverse."""
+        try:  # the ground hangs up once the daemons stopped (their last words recorded)
+            exits = sup.stop(after_stage=self._close_ground_after)
+        except KeyboardInterrupt:
+            exits = sup.exits  # a second Ctrl-C: the children were killed
+            result.ended_by, result.exit_code = "interrupted", 130
+        self._close_ground_after(DAEMON_STAGE)
+        for close in reversed(opened.closers):
+            close()
+        return exits
+
+    def _write_outputs(
+        self, result: SimResult, t0: float | None, t_end: float, exits: list[ChildExit]
+    ) -> None:
+        """metrics.json and report.png into `result`; a failure here keeps the logs and MCAPs."""
         try:
             result.metrics, files = write_outputs(
-                sc, self.out_dir, self.slots, result.ended_by, result.error, t0, t_end, exits,
-                self.timing_s,
+                self.sc, self.out_dir, self.slots, result.ended_by, result.error, t0, t_end,
+                exits, self.timing_s,
             )  # fmt: skip
             self.files.update(files)
         except Exception as exc:  # never lose the run's files to a bug in the summary
@@ -285,7 +319,6 @@ class SwarmRun:
             result.error = result.error or f"writing the outputs failed: {exc!r}"
             self.live.message(f"writing the outputs failed: {exc!r} (the logs and MCAPs stay)")
         result.files = dict(self.files)
-        return result
 
     def _write_inputs(self) -> None:
         path = self.out_dir / "scenario.toml"
@@ -295,7 +328,7 @@ class SwarmRun:
         self.files.update(scenario=path, seeds=seeds)
         self._write_keys()
 
-    def _open_router(self) -> tuple[zenoh.Session, str]:
+    def _open_router(self, sup: Supervisor, opened: _Opened) -> None:
         """A zenoh router in this process on a free loopback port (no zenohd needed)."""
         last: Exception | None = None
         for _ in range(5):  # a free port can be taken by someone else before we bind it
@@ -305,10 +338,24 @@ class SwarmRun:
             conf.insert_json5("scouting/multicast/enabled", "false")
             conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
             try:
-                return zenoh.open(conf), endpoint
+                router = zenoh.open(conf)
             except zenoh.ZError as exc:
                 last = exc
+                continue
+            opened.router, opened.endpoint = router, endpoint
+            opened.closers.append(router.close)
+            return
         raise SimError(f"cannot open the zenoh router on a loopback port: {last}")
+
+    def _open_truth(self, sup: Supervisor, opened: _Opened) -> None:
+        """truth.mcap: every truth pose published through the router."""
+        recorder = opened.truth = TruthRecorder(self.out_dir / "truth.mcap")
+        opened.closers.append(recorder.close)
+        recorder.attach(opened.router, self.sc.swarm)
+        self.files["truth"] = recorder.path
+
+    def _make_launcher(self, sup: Supervisor, opened: _Opened) -> None:
+        opened.launcher = self._launcher(opened.endpoint)
 
     def _launcher(self, endpoint: str) -> Launcher:
         ctx = launchers.LaunchContext(self.sc.swarm, endpoint, self.out_dir)
@@ -345,9 +392,10 @@ class SwarmRun:
             self.ground.close()
             self.ground = None
 
-    def _open_foxglove(self) -> Any:
+    def _open_foxglove(self, sup: Supervisor, opened: _Opened) -> None:
+        """The Foxglove live view, with `foxglove` set (a port in use fails the run here)."""
         if self.foxglove is None:
-            return None
+            return
         from ground.foxglove_view import FoxgloveView, parse_host_port
 
         try:
@@ -358,10 +406,17 @@ class SwarmRun:
             raise SimError(msg) from None
         self.live.message(f"Foxglove: {fox.url} (open it in Foxglove: {fox.app_url()})")
         self.live.banner = f"Foxglove: {fox.url}"  # short: a wrapped line would break the redraw
-        return fox
+        opened.fox = fox
+        opened.closers.append(fox.close)
 
-    def _start_ground(self, launcher: Launcher, recorder: GroundRecorder, fox: Any) -> None:
-        """The run's ground station on each autopilot's GCS port (signed like the daemon's link)."""
+    def _start_ground(self, sup: Supervisor, opened: _Opened) -> None:
+        """The run's ground station on each autopilot's GCS port (signed like the daemon's link),
+        recording to ground.mcap."""
+        recorder = GroundRecorder(self.out_dir / "ground.mcap")
+        opened.closers.append(recorder.close)
+        self.files["ground"] = recorder.path
+        launcher, fox = opened.launcher, opened.fox
+        assert launcher is not None
         endpoints, keys = [], {}
         for slot in self.slots:
             spec = launcher.ground_connection(slot)
@@ -384,7 +439,9 @@ class SwarmRun:
             + f" -> {recorder.path.name}"
         )
 
-    def _start_air(self, sup: Supervisor, endpoint: str) -> None:
+    def _start_air(self, sup: Supervisor, opened: _Opened) -> None:
+        """The air node: the radio channel between the daemons, through the router."""
+        endpoint = opened.endpoint
         c = self.sc.channel
         channel = ChannelParams(
             pn_dbm=c.pn_dbm, gamma=c.gamma, rssi_noise_db=c.rssi_noise_db, lobes=c.lobes,
@@ -399,9 +456,10 @@ class SwarmRun:
         self.live.message(f"started the air node (pid {air.pid}), router {endpoint}")
         sup.wait_for_log(air, READY_LINE, self.sc.boot_timeout_s)
 
-    def _start_autopilots(
-        self, sup: Supervisor, launcher: Launcher, recorder: TruthRecorder
-    ) -> None:
+    def _start_autopilots(self, sup: Supervisor, opened: _Opened) -> None:
+        """Every drone's autopilot; with a launcher that needs it, wait for their truth poses."""
+        launcher, recorder = opened.launcher, opened.truth
+        assert launcher is not None and recorder is not None
         for slot in self.slots:
             for spec in launcher.autopilot_children(slot):
                 sup.start(spec)
@@ -504,7 +562,10 @@ class SwarmRun:
                 f"(check the [daemon] table): {exc}"
             ) from None
 
-    def _start_daemons(self, sup: Supervisor, launcher: Launcher, endpoint: str) -> None:
+    def _start_daemons(self, sup: Supervisor, opened: _Opened) -> None:
+        """One companion daemon (`swarmlink fly`) per drone, each with its generated config."""
+        launcher, endpoint = opened.launcher, opened.endpoint
+        assert launcher is not None
         conf_dir = self.out_dir / "configs"
         conf_dir.mkdir(exist_ok=True)
         for slot in self.slots:
