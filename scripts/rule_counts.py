@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.core.brain import BatchBrain, BrainParams, OwnArrays, ReceptionArrays
+from companion.core.brain import BatchBrain, BatchOutput, BrainParams, OwnArrays, ReceptionArrays
 from companion.core.cones import ConeParams, build_cones
 from companion.core.frames import body_to_ne, ne_to_body
-from companion.core.task import Arena, TaskParams, decide
+from companion.core.task import Arena, TaskOutput, TaskParams, decide
 from companion.core.types import Rule
 from sitl_harness.dynamics import step
 
@@ -61,47 +61,12 @@ def run(kind: str, policy: str, duration_s: float, seed: int) -> dict:
     cmd_ne = np.zeros((N, 2))
     track, marks = [], []  # positions per world step; (position, rule) per control step
     for k in range(int(round(duration_s / DT_S))):
-        t = k * DT_S
         if k % 2 == 0:
             if kind == "perfect":
-                rel = ne_to_body(pos[None] - pos[:, None], yaw[:, None])
-                rel_vel = ne_to_body(np.broadcast_to(vel[None], (N, N, 2)), yaw[:, None])
-                cones = build_cones(
-                    rel,
-                    rel_vel,
-                    np.hypot(rel[..., 0], rel[..., 1]),
-                    others,
-                    RADIUS_M,
-                    params.epsilon_alpha_m,
-                )
-                out = decide(task, cp, cones, ne_to_body(vel, yaw), pos, yaw, direction)
+                out = _perfect_decision(task, cp, params, pos, vel, yaw, direction)
                 direction, cmd_b, rule = out.direction_ne, out.command_body_mps, out.rule
             else:
-                vb = ne_to_body(vel, yaw) + 0.05 * rng.normal(size=(N, 2))
-                sending = np.arange(N) % 2 == (k // 2) % 2
-                seq += sending
-                delivered = others & sending[None, :] & (rng.random((N, N)) > 0.1)
-                dist = np.linalg.norm(pos[None] - pos[:, None], axis=-1)
-                nan = np.full((N, N), np.nan)
-                if kind == "brain_uwb":
-                    rssi, rng_m = nan, dist + 0.1 * rng.normal(size=(N, N))
-                else:
-                    d = np.maximum(dist, 0.05)
-                    rssi, rng_m = -63.0 - 20 * np.log10(d) + 5 * rng.normal(size=(N, N)), nan
-                link = lambda a: np.broadcast_to(np.asarray(a)[None, :], (N, N))  # noqa: E731
-                rx = ReceptionArrays(
-                    delivered,
-                    link(seq),
-                    link(vb[:, 0]),
-                    link(vb[:, 1]),
-                    link(yaw),
-                    link(np.ones(N)),
-                    np.full((N, N), t),
-                    rssi,
-                    rng_m,
-                )
-                own = OwnArrays(vb[:, 0], vb[:, 1], yaw, np.ones(N), pos[:, 0], pos[:, 1])
-                res = brain.step(t, own, rx)
+                res = _brain_step(brain, kind, rng, k, pos, vel, yaw, seq)
                 cmd_b, rule = res.command_body_mps, res.rule
             cmd_ne = body_to_ne(cmd_b, yaw)
             np.add.at(counts, rule, 1)
@@ -125,6 +90,74 @@ def run(kind: str, policy: str, duration_s: float, seed: int) -> dict:
         "track": np.array(track),
         "marks": marks,
     }
+
+
+def _perfect_decision(
+    task: TaskParams,
+    cp: ConeParams,
+    params: BrainParams,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    yaw: np.ndarray,
+    direction: np.ndarray,
+) -> TaskOutput:
+    """Every drone's decision from the others' true relative positions and velocities."""
+    others = ~np.eye(N, dtype=bool)
+    rel = ne_to_body(pos[None] - pos[:, None], yaw[:, None])
+    rel_vel = ne_to_body(np.broadcast_to(vel[None], (N, N, 2)), yaw[:, None])
+    cones = build_cones(
+        rel,
+        rel_vel,
+        np.hypot(rel[..., 0], rel[..., 1]),
+        others,
+        RADIUS_M,
+        params.epsilon_alpha_m,
+    )
+    return decide(task, cp, cones, ne_to_body(vel, yaw), pos, yaw, direction)
+
+
+def _brain_step(
+    brain: BatchBrain,
+    kind: str,
+    rng: np.random.Generator,
+    k: int,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    yaw: np.ndarray,
+    seq: np.ndarray,
+) -> BatchOutput:
+    """One `BatchBrain` step at world step `k` on lossy messages and noisy ranges or RSSI
+    (`seq`, the message counters, advance in place)."""
+    t = k * DT_S
+    others = ~np.eye(N, dtype=bool)
+    vb = ne_to_body(vel, yaw) + 0.05 * rng.normal(size=(N, 2))
+    sending = np.arange(N) % 2 == (k // 2) % 2
+    seq += sending
+    delivered = others & sending[None, :] & (rng.random((N, N)) > 0.1)
+    dist = np.linalg.norm(pos[None] - pos[:, None], axis=-1)
+    nan = np.full((N, N), np.nan)
+    if kind == "brain_uwb":
+        rssi, rng_m = nan, dist + 0.1 * rng.normal(size=(N, N))
+    else:
+        d = np.maximum(dist, 0.05)
+        rssi, rng_m = -63.0 - 20 * np.log10(d) + 5 * rng.normal(size=(N, N)), nan
+
+    def link(a: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(np.asarray(a)[None, :], (N, N))
+
+    rx = ReceptionArrays(
+        delivered,
+        link(seq),
+        link(vb[:, 0]),
+        link(vb[:, 1]),
+        link(yaw),
+        link(np.ones(N)),
+        np.full((N, N), t),
+        rssi,
+        rng_m,
+    )
+    own = OwnArrays(vb[:, 0], vb[:, 1], yaw, np.ones(N), pos[:, 0], pos[:, 1])
+    return brain.step(t, own, rx)
 
 
 def plot(runs: dict[str, dict], path: Path) -> None:
