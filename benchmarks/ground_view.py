@@ -44,6 +44,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -101,39 +102,57 @@ def watch(drones: int, seconds: float, measure_params: bool) -> dict:
                     now = time.monotonic()
                     if now >= next_draw:
                         render(g.view, now)  # what the operator sees, drawn as the tool does
-                        per_draw = [
-                            now - (e.time_boot_ms / 1000.0)
-                            for v in g.view.vehicles.values()
-                            if v.companion is not None
-                            for e in v.companion.estimates.values()
-                            if e.complete
-                        ]
+                        per_draw = [now - sent_s for sent_s, _ in _estimate_times(g)]
                         if per_draw:
                             ages += per_draw
                             newest.append(min(per_draw))
-                        delivery += [
-                            e.t_s - e.time_boot_ms / 1000.0
-                            for v in g.view.vehicles.values()
-                            if v.companion is not None
-                            for e in v.companion.estimates.values()
-                            if e.complete
-                        ]
+                        delivery += [taken_s - sent_s for sent_s, taken_s in _estimate_times(g)]
                         next_draw = now + 1.0
                 wall = time.monotonic() - t0
                 cpu = 100.0 * (cpu_s() - c0) / wall
                 rate = (g.view.messages - m0) / wall
-                rtts = []
-                if measure_params:
-                    for k in range(10):
-                        t_send = time.monotonic()
-                        answer = g.set_param("SWL_SPEED", 0.5 + 0.01 * (k % 5), [1])[1]
-                        if answer.ok:
-                            rtts.append(time.monotonic() - t_send)
+                rtts = _param_rtts_s(g) if measure_params else []
             recorder.close()
             recorded = recorder.count
     finally:
         fake.kill()
         fake.wait(timeout=10)
+    return _watch_result(drones, cpu, rate, recorded, ages, newest, delivery, rtts)
+
+
+def _estimate_times(g: Ground) -> list[tuple[float, float]]:
+    """(sent, taken in) monotonic seconds of every complete estimate the ground shows."""
+    return [
+        (e.time_boot_ms / 1000.0, e.t_s)
+        for v in g.view.vehicles.values()
+        if v.companion is not None
+        for e in v.companion.estimates.values()
+        if e.complete
+    ]
+
+
+def _param_rtts_s(g: Ground) -> list[float]:
+    """PARAM_SET -> PARAM_VALUE round trips to companion 1 (the answered ones)."""
+    rtts = []
+    for k in range(10):
+        t_send = time.monotonic()
+        answer = g.set_param("SWL_SPEED", 0.5 + 0.01 * (k % 5), [1])[1]
+        if answer.ok:
+            rtts.append(time.monotonic() - t_send)
+    return rtts
+
+
+def _watch_result(
+    drones: int,
+    cpu: float,
+    rate: float,
+    recorded: int,
+    ages: list[float],
+    newest: list[float],
+    delivery: list[float],
+    rtts: list[float],
+) -> dict:
+    """`watch`'s JSON: CPU, message rate, estimate ages and delivery, param round trips."""
     ages_ms = 1000.0 * np.asarray(ages)
     newest_ms = 1000.0 * np.asarray(newest)
     res = {
@@ -164,39 +183,13 @@ def pipeline(drones: int, repeats: int = 5) -> dict:
     from ground.record import message_record
     from ground.view import SwarmView
 
-    class Sink:
-        def write(self, data: bytes) -> None:
-            pass
-
-    tx = apm.MAVLink(Sink())
-    packets = []
-    for s in range(1, drones + 1):
-        tx.srcSystem, tx.srcComponent = s, 1
-        packets += [m.pack(tx) for m in (
-            tx.heartbeat_encode(2, 3, 137, 4, 4),
-            tx.sys_status_encode(0, 0, 0, 500, 11800, -1, 87, 0, 0, 0, 0, 0, 0),
-            tx.local_position_ned_encode(1000, 0.3 * s, 0.2 * s, -1.0, 0.1, 0.2, 0.0),
-            tx.attitude_encode(1000, 0.0, 0.0, 0.1 * s, 0.0, 0.0, 0.0),
-        )]  # fmt: skip
-        tx.srcComponent = 191
-        packets.append(tx.heartbeat_encode(18, 8, 0, 0, 4).pack(tx))
-        for n in range(1, drones + 1):
-            if n != s:
-                for name, value in ((f"R{n}", 2.0), (f"B{n}", 30.0), (f"RSD{n}", 0.3),
-                                    (f"BSD{n}", 8.0)):  # fmt: skip
-                    packets.append(tx.named_value_float_encode(1000, name.encode(), value).pack(tx))
+    packets = _traffic_packets(apm, drones)
     n_msg = len(packets)
 
     def per_msg_us(fn: object, items: list) -> float:
-        best = float("inf")
-        for _ in range(repeats):  # the best of a few: the least disturbed by other work
-            t = time.perf_counter()
-            for item in items:
-                fn(item)  # type: ignore[operator]
-            best = min(best, time.perf_counter() - t)
-        return 1e6 * best / len(items)
+        return _per_msg_us(fn, items, repeats)
 
-    rx = apm.MAVLink(Sink())
+    rx = apm.MAVLink(_Sink())
     rx.robust_parsing = True
     msgs = [m for p in packets for m in (rx.parse_buffer(p) or [])]
     out = {"parse": per_msg_us(rx.parse_buffer, packets)}
@@ -209,10 +202,10 @@ def pipeline(drones: int, repeats: int = 5) -> dict:
         out["record"] = per_msg_us(lambda m: rec.message(m, "udpin:0.0.0.0:14550", 1.0), msgs)
 
         rec.close()
-    from ground.record import _ENCODER
+    from companion.jsonsafe import dumps_compact
 
     def encode(m: object) -> None:  # what changed, alone: building and encoding the record
-        _ENCODER.encode(message_record(m, "udpin:0.0.0.0:14550", 1.0))
+        dumps_compact(message_record(m, "udpin:0.0.0.0:14550", 1.0))
 
     def encode_plain(m: object) -> None:  # as before: to_dict(), json.dumps with options
         fields = m.to_dict()  # type: ignore[attr-defined]
@@ -237,6 +230,47 @@ def pipeline(drones: int, repeats: int = 5) -> dict:
         "receive": round(out["receive_plain"] / out["receive"], 2),
     }
     return res
+
+
+class _Sink:
+    """A MAVLink output that drops what it is given (the packets are only packed)."""
+
+    def write(self, data: bytes) -> None:
+        pass
+
+
+def _traffic_packets(apm: Any, drones: int) -> list[bytes]:
+    """One second of `drones` drones' traffic: one of each message per drone and companion,
+    4 (N - 1) estimate values per companion."""
+    tx = apm.MAVLink(_Sink())
+    packets = []
+    for s in range(1, drones + 1):
+        tx.srcSystem, tx.srcComponent = s, 1
+        packets += [m.pack(tx) for m in (
+            tx.heartbeat_encode(2, 3, 137, 4, 4),
+            tx.sys_status_encode(0, 0, 0, 500, 11800, -1, 87, 0, 0, 0, 0, 0, 0),
+            tx.local_position_ned_encode(1000, 0.3 * s, 0.2 * s, -1.0, 0.1, 0.2, 0.0),
+            tx.attitude_encode(1000, 0.0, 0.0, 0.1 * s, 0.0, 0.0, 0.0),
+        )]  # fmt: skip
+        tx.srcComponent = 191
+        packets.append(tx.heartbeat_encode(18, 8, 0, 0, 4).pack(tx))
+        for n in range(1, drones + 1):
+            if n != s:
+                for name, value in ((f"R{n}", 2.0), (f"B{n}", 30.0), (f"RSD{n}", 0.3),
+                                    (f"BSD{n}", 8.0)):  # fmt: skip
+                    packets.append(tx.named_value_float_encode(1000, name.encode(), value).pack(tx))
+    return packets
+
+
+def _per_msg_us(fn: object, items: list, repeats: int) -> float:
+    """Microseconds per item of `fn` over `items`, the best of `repeats` passes."""
+    best = float("inf")
+    for _ in range(repeats):  # the best of a few: the least disturbed by other work
+        t = time.perf_counter()
+        for item in items:
+            fn(item)  # type: ignore[operator]
+        best = min(best, time.perf_counter() - t)
+    return 1e6 * best / len(items)
 
 
 def _receive_us(packets: list[bytes], counting: bool, repeats: int) -> float:
