@@ -159,12 +159,6 @@ def main() -> None:
         json.dumps(
             out
             | {
-                "drone_seconds_per_wall_second": round(drone_s / wall_s, 1),
-                "projected_paper_campaign_s": round(projected_s, 1),
-                "slice_wall_s": round(wall_s, 2),
-                "slice_cpu_s": round(cpu_s, 2),
-                "projected_paper_campaign_cpu_s": round(projected_cpu_s, 1),
-                "projected_on_idle_cores_s": round(projected_cpu_s / args.jobs, 1),
                 "load_average_1min": round(os.getloadavg()[0], 1),
                 "slice_sim_s": args.slice_s,
                 "slice_runs": len(rows),
