@@ -17,13 +17,13 @@ frame, x forward, y right) with a mask `est_valid (T, N_rx, N_tx)`, rules `(T, N
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.core.frames import wrap_angle
+from companion.core.task import Arena
 from companion.core.types import Rule
 from ground.errors import MetricsError
 
@@ -33,32 +33,12 @@ CONVERGED_BEARING_RAD = math.pi / 6  #: bearing error under which an estimate co
 CONVERGED_HOLD_S = 3.0  #: ...and must stay under it for this long
 
 
-@dataclass(frozen=True, slots=True)
-class SquareArena:
-    """An axis-aligned square arena in the local north-east frame.
-
-    Like `companion.core.task.Arena.square`, the south-west corner is at the origin by default.
-    """
-
-    side_m: float
-    south_west_ne_m: tuple[float, float] = (0.0, 0.0)
-
-    def __post_init__(self) -> None:
-        if not (self.side_m > 0 and math.isfinite(self.side_m)):
-            raise MetricsError(f"arena side_m={self.side_m!r} must be a positive number")
-
-    @property
-    def min_ne_m(self) -> NDArray[np.float64]:
-        return np.asarray(self.south_west_ne_m, dtype=float)
-
-    @property
-    def centre_ne_m(self) -> NDArray[np.float64]:
-        return self.min_ne_m + self.side_m / 2
-
-    def border_distance_m(self, pos_ne_m: ArrayLike) -> NDArray[np.float64]:
-        """Distance to the nearest border (negative outside), for any leading shape (..., 2)."""
-        rel = np.abs(np.asarray(pos_ne_m, dtype=float) - self.centre_ne_m)
-        return self.side_m / 2 - np.max(rel, axis=-1)
+def square_arena(side_m: float, south_west_ne_m: tuple[float, float] = (0.0, 0.0)) -> Arena:
+    """The core's square `Arena` of side `side_m` (south-west corner at the origin by default),
+    refusing a side that is not a positive number with a `MetricsError`."""
+    if not (side_m > 0 and math.isfinite(side_m)):
+        raise MetricsError(f"arena side_m={side_m!r} must be a positive number")
+    return Arena.square(side_m, south_west_ne_m)
 
 
 def airspace_density(team_size: int, diameter_m: float, arena_side_m: float) -> float:
@@ -84,7 +64,7 @@ def find_collisions(
     t_s: ArrayLike,
     pos_ne_m: ArrayLike,
     diameter_m: float,
-    arena: SquareArena,
+    arena: Arena,
     border_margin_m: float = BORDER_MARGIN_M,
 ) -> list[dict[str, Any]]:
     """Every contact event: a pair whose centres come closer than one diameter (checked along the
@@ -140,7 +120,7 @@ def flight_time_s(t_s: ArrayLike, collisions: list[dict[str, Any]]) -> float:
 
 
 def coverage_cells(
-    pos_ne_m: ArrayLike, arena: SquareArena, cell_m: float = COVERAGE_CELL_M
+    pos_ne_m: ArrayLike, arena: Arena, cell_m: float = COVERAGE_CELL_M
 ) -> NDArray[np.bool_]:
     """Boolean grid of the arena's cells crossed by any drone, from positions (T, N, 2).
 
@@ -158,13 +138,13 @@ def coverage_cells(
         pts = np.concatenate([seg.reshape(-1, 2), p[-1]], axis=0)
     else:
         pts = p.reshape(-1, 2)
-    idx = np.floor((pts - arena.min_ne_m) / (arena.side_m / n_cells)).astype(int)
+    idx = np.floor((pts - np.asarray(arena.south_west_ne_m)) / (arena.side_m / n_cells)).astype(int)
     inside = np.all((idx >= 0) & (idx < n_cells), axis=-1)
     grid[idx[inside, 0], idx[inside, 1]] = True
     return grid
 
 
-def coverage(pos_ne_m: ArrayLike, arena: SquareArena, cell_m: float = COVERAGE_CELL_M) -> float:
+def coverage(pos_ne_m: ArrayLike, arena: Arena, cell_m: float = COVERAGE_CELL_M) -> float:
     """Share of the arena's cells (0.20 m squares by default) crossed by any drone."""
     return float(coverage_cells(pos_ne_m, arena, cell_m).mean())
 
@@ -269,7 +249,7 @@ def run_metrics(
     pos_ne_m: ArrayLike,
     yaw_rad: ArrayLike,
     diameter_m: float,
-    arena: SquareArena,
+    arena: Arena,
     est_rel_body_m: ArrayLike | None = None,
     est_valid: ArrayLike | None = None,
     rules: ArrayLike | None = None,

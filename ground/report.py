@@ -33,12 +33,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.core.task import Arena
 from companion.flightlog import FlightLogError, read_flightlog
 from companion.jsonsafe import json_safe
 from ground import companion_link as cl
 from ground.errors import ReportError
 from ground.geo import lat_lon_to_ne
-from ground.metrics import SquareArena, run_metrics
+from ground.metrics import run_metrics, square_arena
 from ground.record import TOPIC_PREFIX
 
 DEFAULT_RATE_HZ = 10.0
@@ -220,12 +221,12 @@ def _tracks(data: FlightData) -> dict[int, _Track]:
     return {**local, **global_}
 
 
-def default_arena(pos_ne_m: NDArray[np.float64]) -> SquareArena:
+def default_arena(pos_ne_m: NDArray[np.float64]) -> Arena:
     """The smallest square (whole metres, south-west corner at the lowest north/east seen)."""
     lo = pos_ne_m.reshape(-1, 2).min(axis=0)
     hi = pos_ne_m.reshape(-1, 2).max(axis=0)
     side = max(1.0, float(math.ceil(max(hi - lo))))
-    return SquareArena(side, (float(lo[0]), float(lo[1])))
+    return square_arena(side, (float(lo[0]), float(lo[1])))
 
 
 def near_misses(
@@ -253,7 +254,7 @@ def near_misses(
 def evaluate(
     arrays: FlightArrays,
     diameter_m: float = DEFAULT_DIAMETER_M,
-    arena: SquareArena | None = None,
+    arena: Arena | None = None,
     near_miss_m: float | None = None,
 ) -> dict[str, Any]:
     """The report's numbers: `run_metrics` on the arrays, plus what they were made of."""
@@ -341,7 +342,7 @@ def write_report(
     if not Path(record).exists():
         raise ReportError(f"no recording at {record} (make one with `swarmlink ground --record`)")
     arrays = flight_arrays(load_flight(record, origin), rate_hz, max_age_s, airborne_m)
-    arena = SquareArena(arena_m) if arena_m is not None else None
+    arena = square_arena(arena_m) if arena_m is not None else None
     metrics = evaluate(arrays, diameter_m, arena)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

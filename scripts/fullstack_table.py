@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from companion.flightlog import FlightLogError, read_flightlog
-from ground.metrics import SquareArena
+from ground.metrics import square_arena
 from sitl_harness.fullstack.truthlog import read_truth
 
 
@@ -100,7 +100,7 @@ def border_excursion_m(out: Path, metrics: dict[str, Any]) -> float:
         return math.nan
     if t0 is None or not tracks:
         return math.nan
-    arena = SquareArena(float(metrics["arena_m"]))
+    arena = square_arena(float(metrics["arena_m"]))
     worst = 0.0
     for tr in tracks.values():
         flying = tr.rx_t_s >= t0

@@ -137,6 +137,16 @@ class Arena:
         start, inward = self._edges
         return ((p - start) * inward).sum(axis=-1)
 
+    def border_distance_m(self, pos_ne_m: ArrayLike) -> NDArray[np.float64]:
+        """Distance to the nearest edge's line `(...)`: positive inside, negative outside."""
+        return self.edge_distances_m(pos_ne_m).min(axis=-1)
+
+    @property
+    def south_west_ne_m(self) -> tuple[float, float]:
+        """The lowest north and east of the vertices (a square arena's south-west corner)."""
+        v = self._edges[0]
+        return float(v[:, 0].min()), float(v[:, 1].min())
+
 
 class WallState(NamedTuple):
     """The wall rule's inputs per drone (sec. 5.1, M1)."""

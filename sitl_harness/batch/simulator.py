@@ -34,8 +34,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.methods import DEFAULT_METHOD, method_overrides
+from companion.core.task import Arena
 from companion.warmup import prepare as prepare_compiled
-from ground.metrics import SquareArena, run_metrics, segment_min_distance_m
+from ground.metrics import run_metrics, segment_min_distance_m, square_arena
 from sitl_harness import dynamics, layouts
 from sitl_harness.batch.deciders import DECIDERS, BrainDecider, decider_for  # noqa: F401 (re-export)
 from sitl_harness.batch.decision import (
@@ -154,8 +155,8 @@ class Cell:
             )
 
     @property
-    def arena(self) -> SquareArena:
-        return SquareArena(self.arena_side_m)
+    def arena(self) -> Arena:
+        return square_arena(self.arena_side_m)
 
     def start_positions_ne_m(self) -> NDArray[np.float64]:
         """`sitl_harness.layouts`: up to 4 drones at the paper's corners (drone k at corner k of

@@ -21,7 +21,7 @@ import numpy as np
 from companion.core.types import Rule
 from companion.flightlog import read_flightlog
 from companion.jsonsafe import json_safe
-from ground.metrics import SquareArena, rule_counts, run_metrics
+from ground.metrics import rule_counts, run_metrics, square_arena
 from sitl_harness.errors import SimError
 from sitl_harness.fullstack.launchers import DroneSlot
 from sitl_harness.fullstack.processes import ChildExit
@@ -77,7 +77,7 @@ def write_outputs(
         pairs = metrics["pairs"]
         try:  # the numbers are written even when the picture cannot be drawn
             files["report"] = plot_report(
-                out_dir / "report.png", data.t_s, data.pos_ne_m, nodes, SquareArena(sc.arena_m),
+                out_dir / "report.png", data.t_s, data.pos_ne_m, nodes, square_arena(sc.arena_m),
                 sc.diameter_m, pairs, data.rules, metrics["collisions"],
                 title=f"swarmlink sim: {sc.drones} {sc.autopilot} drones, "
                 f"{sc.arena_m:g} m arena, {sc.radio}, seed {sc.seed}"
@@ -141,7 +141,7 @@ def _flight_metrics(
     """`run_metrics` of the recorded flight (pair series kept for the picture); adds to `facts`
     the distance each drone flew and the grid's time base."""
     metrics = run_metrics(
-        data.t_s, data.pos_ne_m, data.yaw_rad, sc.diameter_m, SquareArena(sc.arena_m),
+        data.t_s, data.pos_ne_m, data.yaw_rad, sc.diameter_m, square_arena(sc.arena_m),
         data.est_rel_body_m, data.est_valid, data.rules, with_series=True,
     )  # fmt: skip
     # count commands actually sent (the grid resamples them), with the shared function

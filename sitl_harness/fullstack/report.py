@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from companion.core.task import Arena
 from companion.core.types import Rule
-from ground.metrics import SquareArena
 
 RULE_COLOURS = {
     Rule.NONE: "#d9d9d9",
@@ -36,7 +36,7 @@ def plot_report(
     t_s: ArrayLike,
     pos_ne_m: ArrayLike,
     labels: Sequence[str],
-    arena: SquareArena,
+    arena: Arena,
     diameter_m: float,
     pairs: Sequence[Mapping[str, Any]] = (),
     rules: ArrayLike | None = None,
@@ -79,7 +79,7 @@ def _draw_map(
     ax: Any,
     p: np.ndarray,
     labels: Sequence[str],
-    arena: SquareArena,
+    arena: Arena,
     diameter_m: float,
     collisions: Sequence[Mapping[str, Any]],
     colours: Any,

@@ -54,7 +54,7 @@ from companion.errors import ConfigError
 from ground.app import Ground
 from ground.endpoints import parse_endpoint
 from ground.errors import GroundError
-from ground.metrics import SquareArena
+from ground.metrics import square_arena
 from ground.record import GroundRecorder
 from sitl_harness.air import READY_LINE, AirConfig, air_argv
 from sitl_harness.channel import ChannelParams
@@ -623,7 +623,7 @@ class SwarmRun:
         return time.monotonic()
 
     def _fly(self, sup: Supervisor, recorder: TruthRecorder, t0: float) -> str:
-        arena = SquareArena(self.sc.arena_m)
+        arena = square_arena(self.sc.arena_m)
         contacts: set[tuple[str, str]] = set()
         stop_at: float | None = None  # with stop_on_collision: a moment after the first contact
         while True:

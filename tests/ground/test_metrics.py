@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
+from companion.core.task import Arena
 from companion.core.types import Rule
 from ground.metrics import (
-    SquareArena,
     airspace_density,
     convergence_time_s,
     coverage,
@@ -15,10 +15,11 @@ from ground.metrics import (
     rule_counts,
     run_metrics,
     segment_min_distance_m,
+    square_arena,
     true_rel_body_m,
 )
 
-ARENA = SquareArena(2.0, (-1.0, -1.0))  # [-1, 1] x [-1, 1]
+ARENA = square_arena(2.0, (-1.0, -1.0))  # [-1, 1] x [-1, 1]
 
 
 def test_density_of_eq_15():
@@ -72,10 +73,10 @@ def test_contact_counted_once_until_separation():
     gap = np.array([1.0, 0.1, 0.1, 1.0, 1.0, 0.1, 0.3])
     pos = np.stack([np.zeros((7, 2)), np.stack([gap, np.zeros(7)], axis=-1)], axis=1)
     t = np.arange(7.0)
-    events = find_collisions(t, pos, 0.2, SquareArena(10.0, (-5.0, -5.0)))
+    events = find_collisions(t, pos, 0.2, square_arena(10.0, (-5.0, -5.0)))
     # contact reached 0.2 m: at t = 0 + 0.8/0.9 and t = 4 + 0.8/0.9; one event each
     assert [e["t_s"] for e in events] == pytest.approx([0.8 / 0.9, 4 + 0.8 / 0.9])
-    assert find_collisions(t, pos + 0.0, 0.05, SquareArena(10.0, (-5.0, -5.0))) == []
+    assert find_collisions(t, pos + 0.0, 0.05, square_arena(10.0, (-5.0, -5.0))) == []
 
 
 def test_true_relative_position_and_errors_in_body_frame():
@@ -129,7 +130,10 @@ def test_left_arena_and_bad_shapes():
     assert run_metrics([0.0, 1.0], pos, np.zeros((2, 1)), 0.1, ARENA)["left_arena"]
     with pytest.raises(ValueError, match="pos_ne_m"):
         run_metrics([0.0], pos, np.zeros((2, 1)), 0.1, ARENA)
-    assert SquareArena(4.0).centre_ne_m == pytest.approx([2.0, 2.0])
-    assert SquareArena(4.0).border_distance_m([[1.0, 0.5], [5.0, 2.0]]) == pytest.approx([0.5, -1])
+    assert square_arena(4.0).centre_ne_m == pytest.approx([2.0, 2.0])
+    assert square_arena(4.0).border_distance_m([[1.0, 0.5], [5.0, 2.0]]) == pytest.approx([0.5, -1])
     with pytest.raises(ValueError, match="side_m"):
-        SquareArena(0.0)
+        square_arena(0.0)
+    # the metrics' arena is the core's (what the Brain flies in), its corner and its borders
+    assert square_arena(4.0, (1.0, 2.0)) == Arena.square(4.0, (1.0, 2.0))
+    assert ARENA.south_west_ne_m == (-1.0, -1.0) and ARENA.side_m == 2.0

@@ -13,7 +13,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from ground.errors import ReportError  # noqa: E402
-from ground.metrics import SquareArena, run_metrics  # noqa: E402
+from ground.metrics import run_metrics, square_arena  # noqa: E402
 from ground.record import GroundRecorder  # noqa: E402
 from ground.report import flight_arrays, load_flight, write_report  # noqa: E402
 
@@ -90,7 +90,7 @@ def test_report_equals_the_simulator_metrics_on_the_same_samples(tmp_path):
     for k in range(40, 70):  # held from step 39 for up to 1 s (10 steps), then invalid
         est[k, 0, 1] = est[39, 0, 1]
         valid[k, 0, 1] = k - 39 <= 10
-    arena = SquareArena(4.0)
+    arena = square_arena(4.0)
     want = run_metrics(t, pos, yaw, 0.3, arena, est, valid)
     got = write_report(
         tmp_path / "g.mcap", tmp_path / "out", rate_hz=RATE_HZ, max_age_s=1.0, diameter_m=0.3,

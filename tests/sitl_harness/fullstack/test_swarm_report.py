@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from companion.core.types import Rule
-from ground.metrics import SquareArena, pair_metrics, run_metrics, true_rel_body_m
+from ground.metrics import pair_metrics, run_metrics, square_arena, true_rel_body_m
 from sitl_harness.fullstack.report import NO_COMMAND, plot_report
 
 
 def _synthetic_run(seed: int = 4):
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, 30.0, 0.1)
-    arena = SquareArena(4.0)
+    arena = square_arena(4.0)
     corners = np.array([[0.5, 0.5], [0.5, 3.5], [3.5, 3.5]])
     phase = t[:, None] / 30.0
     centre = np.array([2.0, 2.0])
@@ -47,7 +47,7 @@ def test_report_draws_and_parses(tmp_path):
 
 def test_report_with_no_estimates_or_rules(tmp_path):
     t, pos, *_ = _synthetic_run()
-    out = plot_report(tmp_path / "r.png", t[:1], pos[:1], ["1", "2", "3"], SquareArena(4.0), 0.5)
+    out = plot_report(tmp_path / "r.png", t[:1], pos[:1], ["1", "2", "3"], square_arena(4.0), 0.5)
     assert out.stat().st_size > 1000
 
 
@@ -63,5 +63,5 @@ def test_many_drones_draw_a_band(tmp_path):
     pairs = pair_metrics(t, pos, yaw, est, valid, with_series=True)
     assert len(pairs) == n * (n - 1)
     labels = [str(k + 1) for k in range(n)]
-    out = plot_report(tmp_path / "many.png", t, pos, labels, SquareArena(8.0), 0.5, pairs)
+    out = plot_report(tmp_path / "many.png", t, pos, labels, square_arena(8.0), 0.5, pairs)
     assert out.stat().st_size > 10_000
