@@ -3,36 +3,21 @@ lazy imports."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _import_graph():
-    spec = importlib.util.spec_from_file_location("import_graph", ROOT / "scripts/import_graph.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["import_graph"] = module  # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
+from tools import import_graph as ig
 
 
 def test_no_import_points_against_the_layers():
-    ig = _import_graph()
     edges = ig.graph()
     assert len(edges) > 100, "the scan found almost no imports: the script is broken"
     assert [f"{e.src} -> {e.dst}" for e in ig.back_edges(edges)] == []
 
 
 def test_no_import_cycle_counting_lazy_imports():
-    ig = _import_graph()
     assert ig.cycles(ig.graph()) == []
 
 
 def test_the_scan_sees_a_back_edge_and_a_cycle(tmp_path):
     """The checks can fail: a planted back-edge and a planted cycle are both found."""
-    ig = _import_graph()
     (tmp_path / "companion" / "core").mkdir(parents=True)
     (tmp_path / "radio_drivers").mkdir()
     (tmp_path / "companion" / "__init__.py").write_text("")
@@ -50,7 +35,6 @@ def test_the_scan_sees_a_back_edge_and_a_cycle(tmp_path):
 
 def test_a_circle_closed_by_a_lazy_import_is_found(tmp_path):
     """a -> b at module level, b -> c -> a inside functions: one circle of three."""
-    ig = _import_graph()
     (tmp_path / "companion").mkdir()
     (tmp_path / "companion" / "__init__.py").write_text("")
     (tmp_path / "companion" / "a.py").write_text("from companion import b\n")

@@ -6,8 +6,8 @@ top-level or lazy (inside a function): a lazy import is still a dependency, so i
 back-edges and for the cycles alike (a circle closed by a lazy import cannot deadlock a module's
 initialisation, but the modules on it still cannot be understood, tested or replaced one by one).
 
-    python scripts/import_graph.py           # summary; exit 1 on a back-edge or a cycle
-    python scripts/import_graph.py --json    # the whole graph as JSON
+    python -m tools.import_graph           # summary; exit 1 on a back-edge or a cycle
+    python -m tools.import_graph --json    # the whole graph as JSON
 """
 
 from __future__ import annotations
