@@ -1,9 +1,10 @@
 """Live terminal status of a full-stack run: per drone mode, companion, estimated vs true.
 
 `status_lines` is a pure function from a snapshot to text lines (tested on its own). `LiveView`
-redraws that block in place on a TTY (ANSI cursor moves) and degrades to one plain line every
-`plain_interval_s` when the output is a pipe or a file (CI logs stay readable), and at once when
-the phase changes (so "all drones airborne" never follows a line from the ground).
+redraws a table of the same rows in place on a TTY (rich's `Live`, imported only then) and
+degrades to one plain line every `plain_interval_s` when the output is a pipe or a file (CI logs
+stay readable), and at once when the phase changes (so "all drones airborne" never follows a
+line from the ground).
 
 What the drones say comes from the run's ground station (`ground.app.Ground` on each vehicle's
 GCS port, as a field team sees it): the vehicle's mode, the companion's state (its HEARTBEAT)
@@ -20,10 +21,13 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from ground.view import SwarmView
 from sitl_harness.truth import TruthPose
+
+if TYPE_CHECKING:
+    from rich.live import Live
 
 
 @dataclass(frozen=True)
@@ -177,8 +181,45 @@ def plain_line(
     return f"[sim {clock}] " + " ".join(parts) + f" collisions={collisions}"
 
 
+def status_table(
+    t_s: float,
+    duration_s: float,
+    views: Sequence[DroneView],
+    collisions: int,
+    wide: bool = True,
+    phase: str = "flying",
+) -> Any:
+    """The live view as a rich `Table`: `status_lines`' header as its title, one row per drone
+    and, when `wide`, one per neighbour under it (estimate / truth)."""
+    from rich.table import Table
+    from rich.text import Text
+
+    head = status_lines(t_s, duration_s, (), collisions, phase=phase)[0]
+    table = Table(title=Text(head), title_justify="left", box=None, pad_edge=False)
+    for name in ("drone", "mode", "h m", "v m/s", "companion", "range est / true m",
+                 "bearing est / true deg"):  # fmt: skip
+        table.add_column(name, justify="left" if name in ("mode", "companion") else "right")
+    for v in views:
+        comp = v.companion or "?"
+        style = "bold red" if comp == "LOST" else None
+        table.add_row(
+            Text(v.node), Text(v.mode), _fmt(v.height_m, "4.2f"), _fmt(v.speed_mps, "4.2f"),
+            Text(comp), "", "", style=style,
+        )  # fmt: skip
+        if wide:
+            for n in v.neighbours:
+                table.add_row(
+                    Text(f"-> {n.node}"), "", "", "", "",
+                    f"{_fmt(n.est_range_m, '5.2f')} / {n.true_range_m:5.2f}",
+                    f"{_fmt(_deg(n.est_bearing_rad), '5.0f')} / "
+                    f"{math.degrees(n.true_bearing_rad):5.0f}",
+                    style="dim",
+                )  # fmt: skip
+    return table
+
+
 class LiveView:
-    """Draws the status block in place on a TTY, or prints plain lines now and then."""
+    """Draws the status table in place on a TTY, or prints plain lines now and then."""
 
     def __init__(
         self,
@@ -194,7 +235,7 @@ class LiveView:
         self.mode = ("tty" if is_tty else "plain") if mode == "auto" else mode
         self.plain_interval_s = plain_interval_s
         self.max_lines = max_lines
-        self._drawn = 0
+        self._live: Live | None = None  #: the TTY's redrawn table, from the first update
         self._last_plain: float | None = None
         self._last_phase: str | None = None
         #: a line kept under the redrawn block (e.g. the Foxglove URL while a run flies)
@@ -222,24 +263,31 @@ class LiveView:
                 self._last_plain = now
                 print(plain_line(t_s, views, collisions, phase), file=self.stream, flush=True)
             return
-        lines = status_lines(t_s, duration_s, views, collisions, phase=phase)
-        if len(lines) > self.max_lines:
-            lines = status_lines(t_s, duration_s, views, collisions, wide=False, phase=phase)
-        if self.banner:
-            lines.append(self.banner)
-        out = []
-        if self._drawn:
-            out.append(f"\x1b[{self._drawn}F")  # cursor up to the start of the block
-        out.extend(f"{line}\x1b[K\n" for line in lines)
-        if self._drawn > len(lines):
-            out.append("\x1b[J")  # clear what the previous, longer block left below
-        self.stream.write("".join(out))
-        self.stream.flush()
-        self._drawn = len(lines)
+        from rich.console import Group
+        from rich.text import Text
+
+        wide = 1 + sum(1 + len(v.neighbours) for v in views) <= self.max_lines
+        table = status_table(t_s, duration_s, views, collisions, wide=wide, phase=phase)
+        block = Group(table, Text(self.banner)) if self.banner else table
+        if self._live is None:
+            from rich.console import Console
+            from rich.live import Live
+
+            console = Console(file=self.stream, force_terminal=True, highlight=False)
+            self._live = Live(block, console=console, auto_refresh=False, redirect_stdout=False,
+                              redirect_stderr=False)  # fmt: skip
+            self._live.start()
+        self._live.update(block, refresh=True)
 
     def message(self, text: str) -> None:
-        """Print a line above the block (crash reports, progress) without breaking the redraw."""
-        if self.mode == "tty" and self._drawn:
-            self.stream.write(f"\x1b[{self._drawn}F\x1b[J")
-            self._drawn = 0
+        """Print a line above the table (crash reports, progress) without breaking the redraw."""
+        if self._live is not None:
+            self._live.console.print(text, markup=False, highlight=False, soft_wrap=True)
+            return
         print(text, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        """Leave the last table on screen (and the cursor shown); plain output needs nothing."""
+        if self._live is not None:
+            self._live.stop()
+            self._live = None

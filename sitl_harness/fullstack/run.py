@@ -220,6 +220,13 @@ class SwarmRun:
         out.mkdir(parents=True, exist_ok=True)
 
     def run(self) -> SimResult:
+        """The whole run; the live view is closed whatever happens (its last table stays)."""
+        try:
+            return self._run()
+        finally:
+            self.live.close()
+
+    def _run(self) -> SimResult:
         self.prepare_out_dir()
         self._write_inputs()
         sc = self.sc

@@ -119,3 +119,16 @@ def test_only_the_chosen_subcommand_is_imported():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     ).stdout.splitlines()
     assert out == ["['companion.bringup.args', 'companion.bringup.cli']", "False False"]
+
+
+def test_the_daemon_path_does_not_import_rich():
+    """`swarmlink fly` stays light on a companion board: rich serves only the terminals' views."""
+    code = (
+        "import sys\n"
+        "import swarmlink.cli, companion.cli, companion.daemon\n"
+        "print('rich' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    ).stdout.split()
+    assert out == ["False"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 
 import pytest
 
@@ -52,20 +53,38 @@ class _Tty(io.StringIO):
         return True
 
 
-def test_tty_redraws_in_place_and_plain_is_rate_limited():
-    views = drone_views(["1", "2"], _truth())
+def _visible(text: str) -> str:
+    """What a terminal shows of rich's output: the text without its escape sequences."""
+    return re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", text)
+
+
+def test_tty_redraws_a_table_in_place_and_plain_is_rate_limited():
+    views = drone_views(["1", "2"], _truth(), {"1": {"companion": "LOST"}})
     tty = _Tty()
     live = LiveView(tty)
     assert live.mode == "tty"
     live.update(1.0, 60.0, views, 0)
+    first = len(tty.getvalue())
     live.update(2.0, 60.0, views, 0)
     out = tty.getvalue()
-    assert "\x1b[" in out and out.count("swarmlink sim") == 2
+    assert out.count("swarmlink sim") == 2
+    assert "\x1b[1A" in out[first:]  # the second table is drawn over the first, not under it
+    shown = _visible(out[first:])
+    assert "t=   2.0/60 s" in shown and "companion" in shown  # the header and the columns
+    row = next(line for line in shown.splitlines() if line.split()[:1] == ["1"])
+    assert row.split()[:5] == ["1", "armed", "1.50", "0.50", "LOST"]
+    assert "\x1b[1;31m" in out  # a lost companion is drawn red
+    assert re.search(r"-> 2\s+\?\s+/\s+3\.00\s+\?\s+/\s+-90", shown)  # no estimate of 2 yet
     live.message("child crashed")
-    assert tty.getvalue().endswith("child crashed\n")
+    after = _visible(tty.getvalue()[len(out) :])
+    assert after.index("child crashed") < after.index("swarmlink sim")  # above the table
     live.banner = "Foxglove: ws://127.0.0.1:8765"
+    mark = len(tty.getvalue())
     live.update(3.0, 60.0, views, 0)
-    assert tty.getvalue().endswith("Foxglove: ws://127.0.0.1:8765\x1b[K\n")  # under the block
+    last = _visible(tty.getvalue()[mark:])
+    assert last.rstrip().endswith("Foxglove: ws://127.0.0.1:8765")  # under the table
+    live.close()
+    assert tty.getvalue().endswith("\x1b[?25h")  # the cursor is shown again
 
     pipe = io.StringIO()
     plain = LiveView(pipe, plain_interval_s=3600)
@@ -73,7 +92,7 @@ def test_tty_redraws_in_place_and_plain_is_rate_limited():
     for k in range(5):
         plain.update(float(k), 60.0, views, 0)
     lines = pipe.getvalue().splitlines()
-    assert len(lines) == 1 and "\x1b" not in lines[0] and "1:armed/1.5m/?" in lines[0]
+    assert len(lines) == 1 and "\x1b" not in lines[0] and "1:armed/1.5m/LOST" in lines[0]
     plain.update(5.0, 60.0, views, 0, phase="airborne")  # a new phase prints at once
     plain.update(6.0, 60.0, views, 0, phase="airborne")
     lines = pipe.getvalue().splitlines()
