@@ -44,6 +44,30 @@ class Answer:
     value: float | None = None
 
 
+class _LiveTable:
+    """The table redrawn in place on a terminal (rich's `Live`, imported only here)."""
+
+    def __init__(self, out: TextIO) -> None:
+        from rich.console import Console
+        from rich.live import Live
+
+        console = Console(file=out, force_terminal=True, highlight=False)
+        self._live = Live(console=console, auto_refresh=False, redirect_stdout=False,
+                          redirect_stderr=False)  # fmt: skip
+        self._live.start()
+
+    def show(self, text: str) -> None:
+        from rich.text import Text
+
+        self._live.update(Text(text), refresh=True)
+
+    def message(self, line: str) -> None:
+        self._live.console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+    def close(self) -> None:
+        self._live.stop()
+
+
 class Ground:
     """Endpoints, the swarm view and the outputs; see the module docstring."""
 
@@ -63,6 +87,7 @@ class Ground:
         self.recorder = recorder
         self.foxglove = foxglove
         self.out = out or sys.stdout
+        self._screen: _LiveTable | None = None  #: the redrawn table while `run` draws one
         self.clock = clock
         self._queue: queue.Queue[tuple[str, Any, float]] = queue.Queue()
         keys = signing_keys or {}  #: endpoint spec -> MAVLink 2 signing key of that link
@@ -148,8 +173,12 @@ class Ground:
 
     def _say(self, event: Event) -> None:
         who = f"system {event.system_id}: " if event.system_id and event.kind == "text" else ""
-        self.out.write(f"[ground] {who}{event.text}\n")
-        self.out.flush()
+        line = f"[ground] {who}{event.text}"
+        if self._screen is not None:
+            self._screen.message(line)  # above the redrawn table
+        else:
+            self.out.write(line + "\n")
+            self.out.flush()
         if self.recorder is not None:
             self.recorder.write(
                 "/ground/event",
@@ -175,17 +204,26 @@ class Ground:
         live = self.out.isatty() if live is None else live
         end = self.clock() + duration_s if duration_s > 0 else math.inf
         next_draw = next_pub = self.clock()
-        while self.clock() < end:
-            self.step(timeout_s=0.05)
-            now = self.clock()
-            if self.foxglove is not None and now >= next_pub:
-                self.foxglove.publish(self.view, now)
-                next_pub = now + publish_s
-            if refresh_s > 0 and now >= next_draw:
-                text = render(self.view, now)
-                self.out.write(("\x1b[H\x1b[2J" + text + "\n") if live else text + "\n\n")
-                self.out.flush()
-                next_draw = now + refresh_s
+        screen = self._screen = _LiveTable(self.out) if live and refresh_s > 0 else None
+        try:
+            while self.clock() < end:
+                self.step(timeout_s=0.05)
+                now = self.clock()
+                if self.foxglove is not None and now >= next_pub:
+                    self.foxglove.publish(self.view, now)
+                    next_pub = now + publish_s
+                if refresh_s > 0 and now >= next_draw:
+                    text = render(self.view, now)
+                    if screen is not None:
+                        screen.show(text)
+                    else:
+                        self.out.write(text + "\n\n")
+                        self.out.flush()
+                    next_draw = now + refresh_s
+        finally:
+            self._screen = None
+            if screen is not None:
+                screen.close()
 
     def wait_for_companions(self, targets: Iterable[int] | None, timeout_s: float) -> list[int]:
         """Step until the companions in `targets` (None: any, then a second more) are heard."""

@@ -45,7 +45,8 @@ log = logging.getLogger(__name__)
 
 
 class Progress:
-    """A one-line progress bar on stderr (plain lines every 10 s when not a terminal).
+    """The campaign's progress on stderr: rich's progress bar on a terminal, a plain line every
+    10 s when not (the same text the bar shows).
 
     The ETA is an upper bound from the work left: every run not finished yet is assumed to fly
     to its time limit, at the cost per simulated run-second measured so far (runs that collide
@@ -65,6 +66,7 @@ class Progress:
         self._t = {t.key: 0.0 for t in tasks}  # simulated time reached, per cell
         self._finished_run_s = 0.0
         self.cluster: Any = None  #: cluster.ClusterStats when running on Dask
+        self._bar: Any = None  #: (rich Progress, its task id) once shown on a terminal
 
     def status(self, cluster: Any) -> None:
         """The cluster's state changed (workers connected, tasks retried)."""
@@ -98,19 +100,46 @@ class Progress:
 
     def _show(self, now: float) -> None:
         elapsed = now - self.t0
+        cluster = ""
+        if self.cluster is not None:
+            cluster = f"  {self.cluster.workers} workers, {self.cluster.retried} tasks retried"
+        eta = f"ETA <= {_fmt_s(self.eta_s(now))}{cluster}"
+        if self.tty:
+            self._show_bar(eta)
+            return
         frac = self.done / self.total if self.total else 1.0
         bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
         text = (
-            f"{self.label} [{bar}] {self.done}/{self.total} runs  "
-            f"{elapsed:5.0f} s elapsed  ETA <= {_fmt_s(self.eta_s(now))}"
+            f"{self.label} [{bar}] {self.done}/{self.total} runs  {elapsed:5.0f} s elapsed  {eta}"
         )
-        if self.cluster is not None:
-            text += f"  {self.cluster.workers} workers, {self.cluster.retried} tasks retried"
-        if self.tty:
-            end = "\n" if self.done >= self.total else ""
-            print("\r" + text, end=end, file=self.stream, flush=True)
-        else:
-            print(text, file=self.stream, flush=True)
+        print(text, file=self.stream, flush=True)
+
+    def _show_bar(self, eta: str) -> None:
+        """The bar on a terminal (rich, redrawn in place); left on screen once every run is in."""
+        if self._bar is None:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import Progress as Bar
+
+            console = Console(file=self.stream, force_terminal=True, highlight=False)
+            bar = Bar(
+                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("runs"), TimeElapsedColumn(), TextColumn("{task.fields[eta]}"),
+                console=console, auto_refresh=False, redirect_stdout=False, redirect_stderr=False,
+            )  # fmt: skip
+            self._bar = bar, bar.add_task(self.label, total=self.total, eta=eta)
+            bar.start()
+        bar, task = self._bar
+        bar.update(task, completed=self.done, eta=eta)
+        bar.refresh()
+        if self.done >= self.total:
+            self.close()
+
+    def close(self) -> None:
+        """Stop redrawing the bar (it stays on screen); plain lines need nothing."""
+        if self._bar is not None:
+            self._bar[0].stop()
+            self._bar = None
 
 
 def _fmt_s(s: float) -> str:
@@ -175,6 +204,7 @@ def run_campaign(
     """
     store = ResultStore(out_dir)
     t0 = time.monotonic()
+    progress: Progress | None = None
     try:
         store.set_meta("campaign_file", str(campaign.path))
         store.set_meta("campaign", campaign.spec.model_dump())
@@ -217,6 +247,8 @@ def run_campaign(
             _execute(todo, by_key, store, progress, jobs)
         return {"simulated": total, "skipped": skipped, "wall_s": time.monotonic() - t0}
     finally:
+        if progress is not None:
+            progress.close()
         store.close()
 
 

@@ -259,3 +259,23 @@ def test_a_tcp_endpoint_that_comes_up_late_goes_away_and_comes_back():
     text = out.getvalue()
     assert text.count("system 7 heard") == 1 and "system 7 back" in text
     assert g.links[0].opened >= 2
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_the_live_table_is_redrawn_in_place_on_a_terminal_and_printed_plain_elsewhere():
+    """On a TTY the table is redrawn over itself (rich's Live); elsewhere each table is printed
+    after the last one, without escape sequences."""
+    ticks = iter(range(10_000))
+    for out in (_Tty(), io.StringIO()):
+        g = Ground([], out=out, clock=lambda: 0.1 * next(ticks))
+        g.run(duration_s=2.0, refresh_s=0.5)
+        drawn = out.getvalue()
+        assert drawn.count("(no vehicle heard yet)") >= 2
+        if isinstance(out, _Tty):
+            assert "\x1b[1A" in drawn and drawn.endswith("\x1b[?25h")  # over itself; cursor back
+        else:
+            assert "\x1b" not in drawn

@@ -272,3 +272,24 @@ def test_progress_eta_is_the_work_left_at_the_cost_so_far():
     now = prog.t0 + 5.0
     assert prog.eta_s(now) == pytest.approx(5.0 / flown * left)
     assert "0/8 runs" in stream.getvalue()  # the first report; then at most every 10 s
+
+
+def test_progress_is_a_redrawn_bar_on_a_terminal_and_plain_lines_elsewhere():
+    import io
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    tasks = load_campaign(TINY, ["avoidance"]).tasks  # 2 cells x 4 runs
+    for stream in (Tty(), io.StringIO()):
+        prog = Progress(tasks, "tiny", stream=stream)
+        for t in tasks:
+            for _ in t.runs:
+                prog.advance(t.key, 20.0)
+        out = stream.getvalue()
+        assert "8/8" in out and "ETA <=" in out
+        if isinstance(stream, Tty):  # rich's bar: redrawn over itself, the cursor shown at the end
+            assert "\r\x1b[2K" in out and out.endswith("\x1b[?25h")
+        else:
+            assert "\x1b" not in out and out.splitlines()[-1].startswith("tiny [#####")
