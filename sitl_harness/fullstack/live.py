@@ -138,6 +138,12 @@ def _deg(value_rad: float | None) -> float | None:
     return None if value_rad is None else math.degrees(value_rad)
 
 
+def header(t_s: float, duration_s: float, collisions: int, phase: str = "flying") -> str:
+    """The live view's first line: the run's clock (or its phase) and the collisions so far."""
+    clock = f"t={t_s:6.1f}/{duration_s:.0f} s" if phase == "flying" else f"{phase} ({t_s:.0f} s)"
+    return f"swarmlink sim  {clock}  collisions so far: {collisions}"
+
+
 def status_lines(
     t_s: float,
     duration_s: float,
@@ -151,9 +157,7 @@ def status_lines(
     `phase` "flying" shows `t_s` of `duration_s`; any other phase (e.g. "taking off") shows
     itself and the time spent in it.
     """
-    clock = f"t={t_s:6.1f}/{duration_s:.0f} s" if phase == "flying" else f"{phase} ({t_s:.0f} s)"
-    head = f"swarmlink sim  {clock}  collisions so far: {collisions}"
-    lines = [head]
+    lines = [header(t_s, duration_s, collisions, phase)]
     for v in views:
         lines.append(
             f"  drone {v.node:>3}  {v.mode:<10} h={_fmt(v.height_m, '4.2f')} m"
@@ -181,20 +185,12 @@ def plain_line(
     return f"[sim {clock}] " + " ".join(parts) + f" collisions={collisions}"
 
 
-def status_table(
-    t_s: float,
-    duration_s: float,
-    views: Sequence[DroneView],
-    collisions: int,
-    wide: bool = True,
-    phase: str = "flying",
-) -> Any:
-    """The live view as a rich `Table`: `status_lines`' header as its title, one row per drone
+def status_table(head: str, views: Sequence[DroneView], wide: bool = True) -> Any:
+    """The live view as a rich `Table`: `head` (see `header`) as its title, one row per drone
     and, when `wide`, one per neighbour under it (estimate / truth)."""
     from rich.table import Table
     from rich.text import Text
 
-    head = status_lines(t_s, duration_s, (), collisions, phase=phase)[0]
     table = Table(title=Text(head), title_justify="left", box=None, pad_edge=False)
     for name in ("drone", "mode", "h m", "v m/s", "companion", "range est / true m",
                  "bearing est / true deg"):  # fmt: skip
@@ -267,7 +263,8 @@ class LiveView:
         from rich.text import Text
 
         wide = 1 + sum(1 + len(v.neighbours) for v in views) <= self.max_lines
-        table = status_table(t_s, duration_s, views, collisions, wide=wide, phase=phase)
+        head = header(t_s, duration_s, collisions, phase)
+        table = status_table(head, views, wide=wide)
         block = Group(table, Text(self.banner)) if self.banner else table
         if self._live is None:
             from rich.console import Console

@@ -115,9 +115,7 @@ def test_only_the_chosen_subcommand_is_imported():
         "print(sorted(m for m in sys.modules if m.startswith('companion.bringup.')))\n"
         "print('scipy' in sys.modules, 'matplotlib' in sys.modules)\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
-    ).stdout.splitlines()
+    out = _printed_by(code)
     assert out == ["['companion.bringup.args', 'companion.bringup.cli']", "False False"]
 
 
@@ -128,7 +126,11 @@ def test_the_daemon_path_does_not_import_rich():
         "import swarmlink.cli, companion.cli, companion.daemon\n"
         "print('rich' in sys.modules)\n"
     )
-    out = subprocess.run(
+    assert _printed_by(code) == ["False"]
+
+
+def _printed_by(code: str) -> list[str]:
+    """The lines a fresh interpreter prints running `code` (a clean sys.modules)."""
+    return subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
-    ).stdout.split()
-    assert out == ["False"]
+    ).stdout.splitlines()
