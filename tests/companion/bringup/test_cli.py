@@ -115,7 +115,22 @@ def test_only_the_chosen_subcommand_is_imported():
         "print(sorted(m for m in sys.modules if m.startswith('companion.bringup.')))\n"
         "print('scipy' in sys.modules, 'matplotlib' in sys.modules)\n"
     )
-    out = subprocess.run(
+    out = _printed_by(code)
+    assert out == ["['companion.bringup.args', 'companion.bringup.cli']", "False False"]
+
+
+def test_the_daemon_path_does_not_import_rich():
+    """`swarmlink fly` stays light on a companion board: rich serves only the terminals' views."""
+    code = (
+        "import sys\n"
+        "import swarmlink.cli, companion.cli, companion.daemon\n"
+        "print('rich' in sys.modules)\n"
+    )
+    assert _printed_by(code) == ["False"]
+
+
+def _printed_by(code: str) -> list[str]:
+    """The lines a fresh interpreter prints running `code` (a clean sys.modules)."""
+    return subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     ).stdout.splitlines()
-    assert out == ["['companion.bringup.args', 'companion.bringup.cli']", "False False"]
