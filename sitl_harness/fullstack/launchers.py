@@ -23,7 +23,8 @@ on zenoh for the air node), plus the MAVLink connection string its daemon uses:
 
 Start positions: `start_positions` spreads the drones over the corners (then evenly around the
 perimeter) of the square arena whose south-west corner is the origin (like
-`companion.core.task.Arena.square`, which `ground.metrics.square_arena` builds), inset from the walls.
+`companion.core.task.Arena.square`, which `ground.metrics.square_arena` builds), inset from the
+walls.
 """
 
 from __future__ import annotations
