@@ -46,6 +46,7 @@ from companion.core.types import OwnState
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True, slots=True)
 class AutopilotState:
     """One own-state sample: what the daemon needs, plus the link's and the vehicle's status.
