@@ -78,15 +78,20 @@ def check_key_file_mode(path: Path) -> os.stat_result:
     return st
 
 
-def load_swarm_keys(path: str | os.PathLike[str]) -> SwarmKeys:
-    """Read a key file (mode checked first); KeyFileError says what is wrong and where."""
+def read_key_file(path: str | os.PathLike[str]) -> bytes:
+    """A key file's bytes, its mode checked first (chmod 600): the rule of every key file here
+    (the swarm keys, a MAVLink signing key); KeyFileError says what is wrong and where."""
     path = Path(path)
     check_key_file_mode(path)
     try:
-        data = path.read_bytes()
+        return path.read_bytes()
     except OSError as exc:
         raise KeyFileError(f"cannot read key file {path}: {exc.strerror}") from exc
-    return parse_swarm_keys(data, str(path))
+
+
+def load_swarm_keys(path: str | os.PathLike[str]) -> SwarmKeys:
+    """Read a key file (mode checked first); KeyFileError says what is wrong and where."""
+    return parse_swarm_keys(read_key_file(path), str(path))
 
 
 def parse_swarm_keys(data: bytes, where: str = "key file") -> SwarmKeys:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import os
 import re
 from dataclasses import dataclass
-from pathlib import Path
 
 from companion.autopilot.errors import SigningKeyError
 from companion.errors import KeyFileError
@@ -79,17 +78,12 @@ class MavlinkSigning:
 
 def load_signing_key(path: str | os.PathLike[str]) -> bytes:
     """The 32-byte key in a key file; SigningKeyError says what is wrong (mode, size, format)."""
-    from companion.keys import check_key_file_mode  # the swarm key's rule: chmod 600
+    from companion.keys import read_key_file  # the swarm key's rule: chmod 600
 
-    path = Path(path)
     try:
-        check_key_file_mode(path)
+        data = read_key_file(path)
     except KeyFileError as exc:
         raise SigningKeyError(f"MAVLink signing {exc}") from None
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise SigningKeyError(f"cannot read signing key file {path}: {exc.strerror}") from None
     return parse_signing_key(data, str(path))
 
 

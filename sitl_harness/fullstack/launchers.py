@@ -448,8 +448,24 @@ def truth_bridge(
     import time
 
     os.environ.setdefault("MAVLINK20", "1")
+    session, pub = _truth_publisher(swarm, node, zenoh_endpoint)  # the session lives as long
+    link = _connect_sitl(mavlink, node)
+    print(f"truth bridge {node}: waiting for a heartbeat on {mavlink}", flush=True)
+    _helper_heartbeat(link)
+    while (first := link.wait_heartbeat(timeout=1.0)) is None:
+        _helper_heartbeat(link)
+    target = sysid if sysid is not None else link.target_system
+    truth = TruthAssembler(node, home_ne_m, origin, target)
+    truth.feed(first, time.monotonic())  # its armed flag, before the next one a second later
+    try:
+        _bridge(link, target, truth, pub, boot, rate_hz)
+    finally:
+        session.close()
+
+
+def _truth_publisher(swarm: str, node: str, zenoh_endpoint: str) -> tuple[Any, Any]:
+    """A zenoh client session and its publisher on `node`'s truth key."""
     import zenoh
-    from pymavlink import mavutil
 
     from sitl_harness.truth import truth_key
 
@@ -458,33 +474,37 @@ def truth_bridge(
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", f'["{zenoh_endpoint}"]')
     session = zenoh.open(conf)
-    pub = session.declare_publisher(truth_key(swarm, node))
-    while True:  # ArduPilot opens its spare port only once its daemon connected to the first
+    return session, session.declare_publisher(truth_key(swarm, node))
+
+
+def _connect_sitl(mavlink: str, node: str) -> Any:
+    """The bridge's pymavlink link, retried while the SITL's port is not up yet."""
+    import time
+
+    from pymavlink import mavutil
+
+    while True:
         try:
             # a harness helper, not a companion: the ground must not take it for one
-            link = mavutil.mavlink_connection(mavlink, source_system=250, source_component=25)
-            break
+            return mavutil.mavlink_connection(mavlink, source_system=250, source_component=25)
         except ConnectionRefusedError:
             print(f"truth bridge {node}: {mavlink} refused the connection, retrying", flush=True)
             time.sleep(1.0)
-    print(f"truth bridge {node}: waiting for a heartbeat on {mavlink}", flush=True)
 
-    def heartbeat() -> None:  # a udpout link must speak first; harmless on TCP
-        link.mav.heartbeat_send(18, 8, 0, 0, 0)  # MAV_TYPE_ONBOARD_CONTROLLER, AUTOPILOT_INVALID
 
-    heartbeat()
-    while (first := link.wait_heartbeat(timeout=1.0)) is None:
-        heartbeat()
-    target = sysid if sysid is not None else link.target_system
-    truth = TruthAssembler(node, home_ne_m, origin, target)
-    truth.feed(first, time.monotonic())  # its armed flag, before the next one a second later
+def _helper_heartbeat(link: Any) -> None:
+    """A udpout link must speak first; harmless on TCP."""
+    link.mav.heartbeat_send(18, 8, 0, 0, 0)  # MAV_TYPE_ONBOARD_CONTROLLER, AUTOPILOT_INVALID
 
-    def request_streams() -> None:  # SITL drops requests made before it is ready: repeat them
-        for msg_id in (32, 30, 164):  # LOCAL_POSITION_NED, ATTITUDE, SIMSTATE
-            link.mav.command_long_send(
-                target, 1, 511, 0, msg_id, 1e6 / rate_hz, 0, 0, 0, 0, 0
-            )  # MAV_CMD_SET_MESSAGE_INTERVAL
 
+def _bridge(
+    link: Any, target: int, truth: TruthAssembler, pub: Any, boot: SpeedupBoot | None,
+    rate_hz: float,
+) -> None:  # fmt: skip
+    """Boot (with `boot`), then publish every pose the SITL's messages complete, for ever."""
+    import time
+
+    node = truth.node
     booting = boot is not None
     print(f"truth bridge {node}: " + ("booting fast" if booting else "publishing"), flush=True)
     t_start = time.monotonic()
@@ -492,25 +512,27 @@ def truth_bridge(
     while True:
         now = time.monotonic()
         if now - last_hb >= 1.0:
-            heartbeat()
+            _helper_heartbeat(link)
             last_hb = now
         if now - truth.last_position_t_s > 2.0 and now - last_request >= 2.0:
-            request_streams()  # until positions flow (ArduPilot: ~42 s after boot), and again
-            last_request = now  # whenever they stop
-        if booting and boot is not None:
-            value = boot.param_set_due(now)
-            if value is not None:
-                link.mav.param_set_send(target, 1, SPEEDUP_PARAM.encode(), value,
-                                        MAV_PARAM_TYPE_REAL32)  # fmt: skip
+            # SITL drops requests made before it is ready: repeat them until positions flow,
+            # and again whenever they stop
+            for msg_id in (32, 30, 164):  # LOCAL_POSITION_NED, ATTITUDE, SIMSTATE
+                link.mav.command_long_send(target, 1, 511, 0, msg_id, 1e6 / rate_hz,
+                                           0, 0, 0, 0, 0)  # fmt: skip  # SET_MESSAGE_INTERVAL
+            last_request = now
+        if booting and boot is not None and (value := boot.param_set_due(now)) is not None:
+            link.mav.param_set_send(target, 1, SPEEDUP_PARAM.encode(), value,
+                                    MAV_PARAM_TYPE_REAL32)  # fmt: skip
         msg = link.recv_match(  # blocking: without it pymavlink returns at once (a busy loop)
             type=["LOCAL_POSITION_NED", "ATTITUDE", "HEARTBEAT", "SIMSTATE", "PARAM_VALUE"],
             blocking=True, timeout=0.2 if booting else 1.0,
         )  # fmt: skip
         if msg is None:
             continue
-        if boot is not None:
+        if booting and boot is not None:
             boot.feed(msg)
-            if booting and boot.done:
+            if boot.done:
                 booting = False
                 print(f"truth bridge {node}: booted in {time.monotonic() - t_start:.1f} s "
                       f"(SIM_SPEEDUP {boot.boot_speedup:g} -> {boot.run_speedup:g}); "
