@@ -22,11 +22,12 @@ def _arm_in_guided(sitl: Sitl, watch: Watch) -> None:
     """As a pilot would: GUIDED, arm (ArduPilot refuses while its pre-arm checks settle: retry)."""
     sitl.set_mode(GUIDED)
     watch.wait(lambda: watch.mode == GUIDED, 10, "GUIDED", sitl.check)
-    deadline = time.monotonic() + 30
-    while not watch.armed:
-        assert time.monotonic() < deadline, "ArduPilot never armed"
+    for _ in range(30):  # one attempt a second
+        if watch.armed:
+            return
         sitl.arm()
         time.sleep(1.0)
+    raise AssertionError("ArduPilot refused to arm for 30 s")
 
 
 def test_the_pilot_takes_off_the_daemon_commands_and_yields_to_the_pilot(tmp_path: Path) -> None:
