@@ -41,7 +41,13 @@ async def _subscribe_and_receive(url: str, topics: list[str], timeout_s: float) 
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         while len(got) < len(topics):
-            frame = await asyncio.wait_for(ws.recv(), max(0.1, deadline - loop.time()))
+            try:
+                frame = await asyncio.wait_for(ws.recv(), max(0.1, deadline - loop.time()))
+            except TimeoutError:
+                raise AssertionError(
+                    f"in {timeout_s:g} s: advertised {sorted(channels)}, subscribed "
+                    f"{sorted(subscribed.values())}, received {sorted(got)}"
+                ) from None
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "advertise":

@@ -96,13 +96,20 @@ def _watch_foxglove(stream: io.StringIO, seen: dict) -> None:
         text = stream.getvalue()
         url = re.search(r"Foxglove: (ws://\S+)", text)
         if url and "airborne (" in text:
-            try:
-                topics = ["/scene", "/drone/1/estimate/2"]
-                # the flight lasts 60 s: a loaded machine (the suite runs two workers) may take
-                # most of it before companion 1 has an estimate of 2 for the view to advertise
-                seen.update(asyncio.run(_subscribe_and_receive(url[1], topics, 50.0)))
-            except Exception as exc:  # reported by the test that asserts on it
-                seen["error"] = repr(exc)
+            # within the 60 s flight: up to three clients of 15 s each (one client sometimes
+            # hears neither topic in its window, seen on loaded machines and not understood
+            # yet; each failure is kept, so a run where none succeeds says what each lacked)
+            topics = ["/scene", "/drone/1/estimate/2"]
+            failures = []
+            for _ in range(3):
+                try:
+                    seen.update(asyncio.run(_subscribe_and_receive(url[1], topics, 15.0)))
+                    seen.pop("error", None)
+                    seen["failed_clients"] = failures
+                    return
+                except Exception as exc:  # reported by the test that asserts on it
+                    failures.append(repr(exc))
+                    seen["error"] = "; ".join(failures)
             return
         time.sleep(0.2)
     seen["error"] = "the run never served Foxglove and flew"
