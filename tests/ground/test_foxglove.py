@@ -31,39 +31,58 @@ def test_host_port_spellings():
         parse_host_port("host:http")
 
 
+RESUBSCRIBE_S = 2.0  #: a subscription silent this long is sent again
+
+
 async def _subscribe_and_receive(url: str, topics: list[str], timeout_s: float) -> dict:
-    """Connect, wait until `topics` are advertised, subscribe, return one message of each."""
+    """Connect, wait until `topics` are advertised, subscribe, return one message of each.
+
+    A subscription that brings nothing within RESUBSCRIBE_S is sent again under a new id: the
+    server can answer a subscription that follows its advertisement at once with "unknown
+    channel" (seen in its log), as if the channel were not yet known to that client's session.
+    """
     got: dict[str, bytes] = {}
     async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
         assert ws.subprotocol == "foxglove.sdk.v1"
         channels: dict[str, dict] = {}
-        subscribed: dict[int, str] = {}
+        subscribed: dict[int, str] = {}  #: subscription id -> topic (every id ever sent)
+        asked_at: dict[str, float] = {}  #: topic -> when its latest subscription went out
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
+
+        async def subscribe(wanted: list[str]) -> None:
+            subs = []
+            for t in wanted:
+                sub_id = len(subscribed) + 1
+                subscribed[sub_id] = t
+                asked_at[t] = loop.time()
+                subs.append({"id": sub_id, "channelId": channels[t]["id"]})
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
         while len(got) < len(topics):
             try:
                 frame = await asyncio.wait_for(ws.recv(), max(0.1, deadline - loop.time()))
             except TimeoutError:
                 raise AssertionError(
                     f"in {timeout_s:g} s: advertised {sorted(channels)}, subscribed "
-                    f"{sorted(subscribed.values())}, received {sorted(got)}"
+                    f"{sorted(set(subscribed.values()))}, received {sorted(got)}"
                 ) from None
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "advertise":
                     for ch in msg["channels"]:
                         channels[ch["topic"]] = ch
-                wanted = [t for t in topics if t in channels and t not in subscribed.values()]
-                if wanted:
-                    subs = []
-                    for t in wanted:
-                        sub_id = len(subscribed) + 1
-                        subscribed[sub_id] = t
-                        subs.append({"id": sub_id, "channelId": channels[t]["id"]})
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
             elif frame[0] == MESSAGE_DATA:
                 sub_id, _log_time = struct.unpack_from("<IQ", frame, 1)
                 got.setdefault(subscribed[sub_id], frame[13:])
+            now = loop.time()
+            wanted = [
+                t for t in topics
+                if t in channels and t not in got
+                and (t not in asked_at or now - asked_at[t] > RESUBSCRIBE_S)
+            ]  # fmt: skip
+            if wanted:
+                await subscribe(wanted)
     return {"messages": got, "channels": channels}
 
 
